@@ -1,0 +1,18 @@
+# Plain logging to the console and to <run dir>/livepose.log.
+version: 1
+formatters:
+  simple:
+    format: "[%(asctime)s][%(name)s][%(levelname)s] %(message)s"
+handlers:
+  console:
+    class: logging.StreamHandler
+    formatter: simple
+    stream: ext://sys.stderr
+  file:
+    class: logging.FileHandler
+    formatter: simple
+    filename: ${hydra.runtime.output_dir}/livepose.log
+root:
+  level: INFO
+  handlers: [console, file]
+disable_existing_loggers: false

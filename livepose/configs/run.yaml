@@ -1,0 +1,28 @@
+# `livepose run`: online reconstruction with pose updates, scored at every checkpoint.
+# Every group below is overridable on the command line; `-m` sweeps comma lists.
+defaults:
+  - _self_
+  - dataset: synthetic          # dataset=dvmvs dataset.root=../shared/data/hololens-000 | scannet | tum | sevenscenes
+  - posestream: simulated       # posestream=static | livepose posestream.file=PATH
+  - method: rgbd                # method=deepvideomvs | atlas | neuralrecon | <a plugin's method>
+  - strategy: deintegrate       # strategy=no_updates | reintegrate | from_scratch
+  - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...
+  - eval: default               # eval.trim=false eval.voxel_size=0.04 ...
+  - override hydra/job_logging: livepose
+  - optional local: default     # git-ignored machine settings (configs/local/default.yaml)
+
+seed: 0
+max_frames: null                # stop after this many frames (quick looks); null = whole sequence
+device: cpu                     # cpu | cuda (when the method supports it)
+save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory
+resume: null                    # path of a session checkpoint to resume from
+checkpoint_every: 0             # save a session checkpoint every N time steps (0 = never)
+
+hydra:
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${method.name}_${strategy.name}
+  sweep:
+    dir: outputs/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${method.name}_${strategy.name}
+  job:
+    chdir: false

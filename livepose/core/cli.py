@@ -1,0 +1,61 @@
+"""The ``livepose`` console script: one subcommand per job, hydra overrides after it.
+
+Each subcommand lives in :mod:`livepose.core.commands` as a module with
+``main(argv: list[str]) -> int``; they are imported lazily so ``livepose plugins``
+does not pay for torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Optional, Sequence
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("livepose.core.commands.run", "online reconstruction + evaluation (hydra overrides, -m sweeps)"),
+    "demo": ("livepose.core.commands.demo", "three strategies on the built-in synthetic scene, one table"),
+    "plugins": ("livepose.core.commands.plugins", "list plugins and the methods, datasets, streams, strategies they add"),
+    "report": ("livepose.core.commands.report", "Table-1 style table and F-score plot from run directories"),
+    "eval-mesh": ("livepose.core.commands.eval_mesh", "metrics of one predicted mesh against one ground-truth mesh"),
+    "posestream": ("livepose.core.commands.posestream", "simulate a SLAM pose stream, or summarise a stream file"),
+    "bench": ("livepose.core.commands.bench", "benchmarks: tsdf, render, eval"),
+    "train": ("livepose.core.commands.train", "train a learned method (method=deepvideomvs | atlas | neuralrecon)"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: livepose <command> [hydra overrides | options]", "", "commands:"]
+    for name, (_, text) in COMMANDS.items():
+        lines.append(f"  {name:<11} {text}")
+    lines.append("")
+    lines.append("e.g.  livepose run -m strategy=no_updates,reintegrate,deintegrate")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    if args[0] in ("--version", "-V"):
+        from livepose import __version__
+
+        print(f"livepose {__version__}")
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"livepose: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    from livepose.core.errors import LiveposeError
+
+    try:
+        rc = module.main(rest)
+    except LiveposeError as exc:
+        print(f"livepose {name}: error: {exc}", file=sys.stderr)
+        return 1
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

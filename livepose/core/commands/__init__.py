@@ -1,0 +1,1 @@
+"""Subcommands of the ``livepose`` console script (see :mod:`livepose.core.cli`)."""

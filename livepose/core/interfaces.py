@@ -1,0 +1,228 @@
+"""The method contract of livepose, in the paper's notation.
+
+A method keeps a scene state R (a :class:`Reconstruction`). New frame bundles are
+integrated, R_t = F+(R_{t-1}, B); when SLAM corrects the poses of a bundle that was
+already integrated, the scheduler applies R_t = F+(F-(R_{t-1}, B_old), B_new), where
+F- (a :class:`Deintegrator`) removes what F+ (an :class:`Integrator`) added.
+
+Everything here is method-agnostic: the scheduler, the evaluation and the CLI reach a
+method only through these classes and the :class:`MethodSpec` a plugin registers.
+
+Pose convention everywhere in livepose: a pose is a 4x4 camera-to-world matrix in
+metres with OpenCV camera axes (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Mapping, Optional, Sequence
+
+import numpy as np
+
+__all__ = [
+    "Frame",
+    "Bundle",
+    "Reconstruction",
+    "Integrator",
+    "Deintegrator",
+    "MethodParts",
+    "MethodSpec",
+    "check_pose",
+    "check_poses",
+    "pose_is_valid",
+]
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+def pose_is_valid(pose: np.ndarray) -> bool:
+    """True when ``pose`` (4x4 camera-to-world, metres) is finite everywhere.
+
+    SLAM streams mark lost tracking with non-finite coefficients (ScanNet uses -inf).
+    """
+    return bool(np.all(np.isfinite(pose)))
+
+
+def check_pose(pose: Any, what: str = "pose") -> np.ndarray:
+    """Return ``pose`` as a float64 (4, 4) camera-to-world matrix (metres, OpenCV axes).
+
+    Raises ``ValueError`` naming ``what`` and the offending shape or values when the
+    input is not a finite 4x4 matrix.
+    """
+    arr = np.asarray(pose, dtype=np.float64)
+    if arr.shape != (4, 4):
+        raise ValueError(f"{what}: expected a 4x4 camera-to-world matrix, got shape {tuple(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what}: expected a finite 4x4 camera-to-world matrix, got non-finite values:\n{arr}")
+    return arr
+
+
+def check_poses(poses: Any, n: Optional[int] = None, what: str = "poses") -> np.ndarray:
+    """Return ``poses`` as a float64 (N, 4, 4) stack of finite camera-to-world matrices."""
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise ValueError(f"{what}: expected an (N, 4, 4) stack of camera-to-world matrices, got shape {tuple(arr.shape)}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"{what}: expected {n} poses (one per frame), got {arr.shape[0]}")
+    bad = ~np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{what}: poses at positions {np.flatnonzero(bad).tolist()} are not finite")
+    return arr
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@dataclass
+class Frame:
+    """One captured view.
+
+    Attributes:
+        index: position of the frame in capture order (0-based); pose streams refer to it.
+        image: RGB, uint8, (H, W, 3).
+        intrinsics: (3, 3) pinhole matrix for this image size.
+        depth: metres, float32, (H, W), 0 = invalid; ``None`` when the source has no depth.
+        gt_pose: (4, 4) ground-truth camera-to-world (metres, OpenCV axes), non-finite when
+            unknown; ``None`` when the dataset has no ground truth.
+        name: the frame's name in its dataset (file stem, timestamp), for messages.
+    """
+
+    index: int
+    image: np.ndarray
+    intrinsics: np.ndarray
+    depth: Optional[np.ndarray] = None
+    gt_pose: Optional[np.ndarray] = None
+    name: str = ""
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+
+@dataclass
+class Bundle:
+    """Frames plus the poses a method integrates (or de-integrates) them with.
+
+    Attributes:
+        bundle_id: the scheduler's id for this bundle; stable across updates.
+        frames: the views, in capture order.
+        poses: (N, 4, 4) camera-to-world matrices (metres, OpenCV axes), one per frame;
+            for a de-integration bundle these are the stale poses it was integrated with.
+    """
+
+    bundle_id: int
+    frames: list[Frame]
+    poses: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.poses = check_poses(self.poses, n=len(self.frames), what=f"bundle {self.bundle_id} poses")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def frame_indices(self) -> list[int]:
+        return [f.index for f in self.frames]
+
+
+# ----------------------------------------------------------------------------- method contract
+
+
+class Reconstruction(abc.ABC):
+    """A method's scene state R_t."""
+
+    @abc.abstractmethod
+    def extract_mesh(self):  # -> trimesh.Trimesh
+        """Return the current surface as a ``trimesh.Trimesh`` in world coordinates (metres).
+
+        An empty scene returns an empty mesh, never ``None``.
+        """
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume: numpy arrays, tensors and plain Python values."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+
+    def memory_bytes(self) -> int:
+        """Bytes held by the scene state (volumes, stored per-view data). Default 0."""
+        return 0
+
+
+class Integrator(abc.ABC):
+    """F+: adds a bundle's contribution to a reconstruction."""
+
+    @abc.abstractmethod
+    def integrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        """Integrate ``bundle`` (frames + camera-to-world poses) into ``reconstruction`` in place."""
+
+
+class Deintegrator(abc.ABC):
+    """F-: removes a bundle's earlier contribution from a reconstruction."""
+
+    @abc.abstractmethod
+    def deintegrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        """Remove ``bundle`` from ``reconstruction`` in place.
+
+        ``bundle.poses`` are the camera-to-world poses the bundle was integrated with.
+        """
+
+
+@dataclass
+class MethodParts:
+    """What :attr:`MethodSpec.build` returns: the pieces the scheduler drives.
+
+    ``new_reconstruction()`` makes an empty scene state (the ``from_scratch`` strategy
+    calls it on every update); ``integrator`` and ``deintegrator`` are shared by all of
+    them. ``deintegrator`` is ``None`` for a method that cannot de-integrate.
+    """
+
+    new_reconstruction: Callable[[], Reconstruction]
+    integrator: Integrator
+    deintegrator: Optional[Deintegrator] = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A reconstruction method as a plugin registers it (see ``register_methods``).
+
+    Attributes:
+        name: the ``method=`` value, lower case (``rgbd``, ``deepvideomvs``).
+        description: one line telling users when to pick it.
+        build: takes the composed ``method`` config node and returns :class:`MethodParts`.
+            Load weights here, once per run.
+        deintegration: ``"exact"`` (linear, F- is the exact inverse), ``"learned"``
+            (a network approximates F-) or ``"none"``.
+        needs_depth: True when the method consumes sensor depth (``rgbd``).
+    """
+
+    name: str
+    description: str
+    build: Callable[[Mapping[str, Any]], MethodParts]
+    deintegration: Literal["exact", "learned", "none"] = "exact"
+    needs_depth: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.name or self.name != self.name.strip().lower() or " " in self.name:
+            raise ValueError(f"method name must be a lower-case slug, got {self.name!r}")
+        if self.deintegration not in ("exact", "learned", "none"):
+            raise ValueError(
+                f"method {self.name!r}: deintegration must be 'exact', 'learned' or 'none', got {self.deintegration!r}"
+            )
+
+
+def stack_poses(poses: Sequence[np.ndarray]) -> np.ndarray:
+    """Stack camera-to-world matrices into an (N, 4, 4) float64 array."""
+    if len(poses) == 0:
+        return np.zeros((0, 4, 4))
+    return np.stack([np.asarray(p, dtype=np.float64) for p in poses])

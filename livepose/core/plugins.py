@@ -1,0 +1,196 @@
+"""Plugin discovery and the registries built from it.
+
+Sequence (after datasette): make the manager, add the hookspecs, optionally trace hook
+calls (``LIVEPOSE_TRACE_PLUGINS=1``), load the ``livepose`` entry-point group (bundled
+plugins included), then the modules named in ``LIVEPOSE_PLUGINS``, and finally
+``check_pending()`` so that a misspelled hook name fails loudly.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any, Iterable, Optional
+
+import pluggy
+
+from livepose.core import hookspecs
+from livepose.core.errors import DuplicateNameError, PluginError, UnknownNameError
+
+ENTRY_POINT_GROUP = "livepose"
+
+_pm: Optional[pluggy.PluginManager] = None
+
+
+def _make_manager() -> pluggy.PluginManager:
+    pm = pluggy.PluginManager("livepose")
+    pm.add_hookspecs(hookspecs)
+    if os.environ.get("LIVEPOSE_TRACE_PLUGINS"):
+        def before(hook_name, hook_impls, kwargs):  # noqa: ANN001
+            print(f"[livepose] hook {hook_name} -> {[i.plugin_name for i in hook_impls]}", file=sys.stderr)
+
+        def after(outcome, hook_name, hook_impls, kwargs):  # noqa: ANN001
+            pass
+
+        pm.add_hookcall_monitoring(before, after)
+    pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP)
+    for name in filter(None, (s.strip() for s in os.environ.get("LIVEPOSE_PLUGINS", "").split(","))):
+        if pm.get_plugin(name) is None:
+            try:
+                module = importlib.import_module(name)
+            except ImportError as exc:
+                raise PluginError(f"LIVEPOSE_PLUGINS names {name!r}, which cannot be imported: {exc}") from exc
+            pm.register(module, name=name)
+    pm.check_pending()
+    return pm
+
+
+def get_plugin_manager() -> pluggy.PluginManager:
+    """The process-wide plugin manager, built on first use."""
+    global _pm
+    if _pm is None:
+        _pm = _make_manager()
+    return _pm
+
+
+def reset_plugin_manager() -> None:
+    """Forget the manager so the next lookup rediscovers plugins (tests use this)."""
+    global _pm
+    _pm = None
+
+
+def register_plugin(plugin: Any, name: Optional[str] = None) -> str:
+    """Register a plugin object or module in this process (tests, notebooks)."""
+    pm = get_plugin_manager()
+    registered = pm.register(plugin, name=name)
+    pm.check_pending()
+    return registered
+
+
+def unregister_plugin(name: str) -> None:
+    pm = get_plugin_manager()
+    plugin = pm.get_plugin(name)
+    if plugin is not None:
+        pm.unregister(plugin)
+
+
+# ----------------------------------------------------------------------------- registries
+
+_KINDS = {
+    "method": "register_methods",
+    "dataset": "register_datasets",
+    "posestream": "register_posestreams",
+    "strategy": "register_strategies",
+}
+
+
+@dataclass(frozen=True)
+class Registered:
+    spec: Any
+    plugin: str
+
+
+def _plugin_name(pm: pluggy.PluginManager, plugin: Any) -> str:
+    return pm.get_name(plugin) or repr(plugin)
+
+
+def registry(kind: str) -> dict[str, Registered]:
+    """Every registered spec of ``kind`` (method, dataset, posestream, strategy) by name.
+
+    Raises :class:`DuplicateNameError` naming both plugins when two claim one name.
+    """
+    pm = get_plugin_manager()
+    hook_name = _KINDS[kind]
+    hook = getattr(pm.hook, hook_name)
+    out: dict[str, Registered] = {}
+    for impl in reversed(hook.get_hookimpls()):  # registration order
+        owner = _plugin_name(pm, impl.plugin)
+        specs = impl.function() or []
+        for spec in specs:
+            name = getattr(spec, "name", None)
+            if not isinstance(name, str):
+                raise PluginError(f"plugin {owner!r}: {hook_name} returned {spec!r}, which has no 'name'")
+            if name in out:
+                raise DuplicateNameError(
+                    f"{kind} {name!r} is registered by two plugins: {out[name].plugin!r} and {owner!r}; "
+                    f"uninstall one of them or rename its {kind}"
+                )
+            out[name] = Registered(spec, owner)
+    return out
+
+
+def get(kind: str, name: str) -> Any:
+    """The spec of ``kind`` called ``name``; an unknown name lists the installed ones."""
+    reg = registry(kind)
+    if name not in reg:
+        installed = ", ".join(sorted(reg)) or "(none)"
+        raise UnknownNameError(f"unknown {kind} {name!r}; installed {kind}s: {installed}")
+    return reg[name].spec
+
+
+def get_method(name: str):
+    return get("method", name)
+
+
+def get_dataset(name: str):
+    return get("dataset", name)
+
+
+def get_posestream(name: str):
+    return get("posestream", name)
+
+
+def get_strategy(name: str):
+    return get("strategy", name)
+
+
+def config_dirs() -> list[str]:
+    """Hydra search-path entries contributed by plugins (``register_config_dirs``)."""
+    pm = get_plugin_manager()
+    dirs: list[str] = []
+    for result in pm.hook.register_config_dirs():
+        for d in result or []:
+            d = str(d)
+            if d not in dirs:
+                dirs.append(d)
+    return dirs
+
+
+def plugin_table() -> list[dict[str, Any]]:
+    """One row per plugin: name, version, hooks, and what each registry got from it."""
+    pm = get_plugin_manager()
+    dists = {}
+    for plugin, dist in pm.list_plugin_distinfo():
+        dists[_plugin_name(pm, plugin)] = dist
+    rows = []
+    regs = {kind: registry(kind) for kind in _KINDS}
+    for plugin in pm.get_plugins():
+        name = _plugin_name(pm, plugin)
+        dist = dists.get(name)
+        version = getattr(dist, "version", None)
+        if version is None:
+            version = getattr(plugin, "__version__", None) or _package_version()
+        row = {
+            "name": name,
+            "version": version,
+            "hooks": sorted(h.name for h in pm.get_hookcallers(plugin) or []),
+        }
+        for kind, reg in regs.items():
+            row[{"strategy": "strategies"}.get(kind, kind + "s")] = sorted(n for n, r in reg.items() if r.plugin == name)
+        rows.append(row)
+    rows.sort(key=lambda r: r["name"])
+    return rows
+
+
+def _package_version() -> str:
+    try:
+        return importlib.metadata.version("livepose")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "unknown"
+
+
+def iter_names(kind: str) -> Iterable[str]:
+    return sorted(registry(kind))

@@ -1,0 +1,1 @@
+"""Keyframes, bundles, the update filter, strategies and the live session API."""

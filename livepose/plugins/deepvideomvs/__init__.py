@@ -1,0 +1,8 @@
+"""The `deepvideomvs` method plugin (not implemented yet: registers nothing)."""
+
+from livepose import hookimpl
+
+
+@hookimpl
+def register_methods():
+    return []
