@@ -1,0 +1,50 @@
+"""Shared fixtures.
+
+``shared_dir`` points at ``../shared`` beside the project (the hololens sample, the
+official DeepVideoMVS weights). A test that needs it is skipped when it is missing on a
+developer's machine, but *fails* under CI (``CI=true``), so CI cannot pass by skipping.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("LIVEPOSE_SHARED", ROOT.parent / "shared")).resolve()
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        msg = f"needs {path} (the ../shared folder beside the project)"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(msg + "; under CI=true this is a failure, not a skip")
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return _require(SHARED)
+
+
+@pytest.fixture(scope="session")
+def hololens_dir() -> Path:
+    return _require(SHARED / "data" / "hololens-000")
+
+
+@pytest.fixture(scope="session")
+def dvmvs_weights_dir() -> Path:
+    return _require(SHARED / "weights" / "deepvideomvs")
+
+
+@pytest.fixture(autouse=True)
+def _fresh_plugin_manager():
+    """Each test starts from the installed plugins only."""
+    from livepose.core.plugins import reset_plugin_manager
+
+    reset_plugin_manager()
+    yield
+    reset_plugin_manager()
