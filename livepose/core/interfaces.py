@@ -204,6 +204,8 @@ class MethodSpec:
         deintegration: ``"exact"`` (linear, F- is the exact inverse), ``"learned"``
             (a network approximates F-) or ``"none"``.
         needs_depth: True when the method consumes sensor depth (``rgbd``).
+        train: for learned methods, ``train(cfg)`` runs ``livepose train method=<name>``
+            with the whole composed train config; returns a dict of final figures.
     """
 
     name: str
@@ -211,6 +213,7 @@ class MethodSpec:
     build: Callable[[Mapping[str, Any]], MethodParts]
     deintegration: Literal["exact", "learned", "none"] = "exact"
     needs_depth: bool = False
+    train: Optional[Callable[[Mapping[str, Any]], Any]] = None
 
     def __post_init__(self) -> None:
         if not self.name or self.name != self.name.strip().lower() or " " in self.name:
