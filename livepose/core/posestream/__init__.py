@@ -1,11 +1,40 @@
-"""Pose streams (``posestream=``). Filled in by the pose-stream issue."""
+"""Pose streams (``posestream=``): every pose estimate a SLAM system issues, in order.
+
+Every stream a :class:`~livepose.core.specs.PoseStreamSpec` makes for a dataset of N
+frames has, for each frame f, a first estimate issued at t=f (its tracking estimate,
+non-finite when lost); later estimates for f are updates.
+"""
 
 from __future__ import annotations
 
+from typing import Any
+
 from livepose.core.posestream.stream import PoseStream
 
-__all__ = ["PoseStream", "posestream_specs"]
+__all__ = ["PoseStream", "posestream_specs", "make_posestream"]
+
+
+def _make_static(cfg: Any, dataset: Any) -> PoseStream:
+    from livepose.core.posestream.static import make_static
+
+    return make_static(cfg, dataset)
 
 
 def posestream_specs() -> list:
-    return []
+    from livepose.core.specs import PoseStreamSpec
+
+    return [
+        PoseStreamSpec("static", "ground-truth poses, each issued at its own frame, never updated", _make_static),
+    ]
+
+
+def make_posestream(cfg: Any, dataset: Any) -> PoseStream:
+    """Build the stream the composed ``posestream`` config node names (``cfg.name``)."""
+    from livepose.core.config import get
+    from livepose.core.errors import ConfigError
+    from livepose.core.plugins import get_posestream
+
+    name = get(cfg, "name")
+    if not name:
+        raise ConfigError("posestream.name is missing: pick one with posestream=<name>")
+    return get_posestream(str(name)).make(cfg, dataset)

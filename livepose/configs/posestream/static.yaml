@@ -1,0 +1,2 @@
+# The ground-truth poses, each issued at its own frame; no updates ever.
+name: static
