@@ -1,0 +1,114 @@
+"""The pure-torch sparse conv equals a masked dense conv3d on the active set."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from livepose.core.nn.sparse import (
+    SparseConv3d,
+    SparseTensor,
+    dense_reference,
+    torchsparse_kernel_to_dense,
+    torchsparse_offsets,
+)
+
+
+def _random_sites(n: int, box: int, stride: int = 1, seed: int = 0) -> SparseTensor:
+    g = torch.Generator().manual_seed(seed)
+    coords = torch.unique(torch.randint(-box, box, (n, 3), generator=g) * stride, dim=0)
+    feats = torch.randn(coords.shape[0], 5, generator=g, dtype=torch.float64)
+    return SparseTensor(coords, feats, stride)
+
+
+@pytest.mark.parametrize("k,stride", [(3, 1), (3, 2), (5, 1), (1, 1)])
+def test_submanifold_matches_dense(k, stride):
+    torch.manual_seed(1)
+    x = _random_sites(300, 6, stride)
+    conv = SparseConv3d(5, 7, kernel_size=k).double()
+    out = conv(x)
+    assert torch.equal(out.coords, x.coords)
+    torch.testing.assert_close(out.feats, dense_reference(conv, x))
+
+
+def test_down_and_transposed_up_match_dense():
+    torch.manual_seed(2)
+    x = _random_sites(300, 6)
+    down = SparseConv3d(5, 4, kernel_size=2, stride=2, bias=True).double()
+    y = down(x)
+    assert y.stride == 2 and bool((y.coords % 2 == 0).all())
+    # every parent has at least one child and every child has its parent
+    assert y.coords.shape[0] == torch.unique(torch.div(x.coords, 2, rounding_mode="floor"), dim=0).shape[0]
+    torch.testing.assert_close(y.feats, dense_reference(down, x))
+    up = SparseConv3d(4, 3, kernel_size=2, stride=2, transposed=True).double()
+    z = up(y, target=x)
+    assert torch.equal(z.coords, x.coords)
+    torch.testing.assert_close(z.feats, dense_reference(up, y, target=x))
+
+
+def test_gradients_flow_to_weights_and_features():
+    x = _random_sites(100, 4)
+    x.feats.requires_grad_(True)
+    conv = SparseConv3d(5, 2).double()
+    conv(x).feats.sum().backward()
+    assert conv.weight.grad is not None and conv.weight.grad.abs().sum() > 0
+    assert x.feats.grad.abs().sum() > 0
+
+
+def _torchsparse_semantics(x: SparseTensor, kernel: torch.Tensor, transposed_target=None) -> torch.Tensor:
+    """What torchsparse v1 computes, written from its definition: out[o] = sum_n in[o + off_n*s] K[n]."""
+    k = round(kernel.shape[0] ** (1 / 3))
+    offs = torchsparse_offsets(k)
+    lut = {tuple(c.tolist()): i for i, c in enumerate(x.coords)}
+    if transposed_target is not None:
+        s = transposed_target.stride
+        out = torch.zeros(transposed_target.coords.shape[0], kernel.shape[2], dtype=x.feats.dtype)
+        for j, p in enumerate(transposed_target.coords.tolist()):
+            for n, off in enumerate(offs.tolist()):
+                q = tuple(p[d] - off[d] * s for d in range(3))
+                if q in lut:
+                    out[j] += x.feats[lut[q]] @ kernel[n]
+        return out
+    s = x.stride
+    out = torch.zeros(x.coords.shape[0], kernel.shape[2], dtype=x.feats.dtype)
+    for j, o in enumerate(x.coords.tolist()):
+        for n, off in enumerate(offs.tolist()):
+            q = tuple(o[d] + off[d] * s for d in range(3))
+            if q in lut:
+                out[j] += x.feats[lut[q]] @ kernel[n]
+    return out
+
+
+def test_torchsparse_kernel_layout_converts_exactly():
+    torch.manual_seed(3)
+    x = _random_sites(60, 3)
+    kernel = torch.randn(27, 5, 6, dtype=torch.float64)
+    conv = SparseConv3d(5, 6, 3).double()
+    with torch.no_grad():
+        conv.weight.copy_(torchsparse_kernel_to_dense(kernel))
+    torch.testing.assert_close(conv(x).feats, _torchsparse_semantics(x, kernel))
+    # an asymmetric kernel makes the check sensitive to the offset order
+    assert not torch.allclose(torchsparse_kernel_to_dense(kernel), torchsparse_kernel_to_dense(kernel.flip(0)))
+
+
+def test_torchsparse_transposed_kernel_converts_exactly():
+    torch.manual_seed(4)
+    fine = _random_sites(80, 4)
+    coarse = SparseConv3d(5, 5, 2, 2).double()(fine)
+    kernel = torch.randn(8, 5, 3, dtype=torch.float64)
+    up = SparseConv3d(5, 3, 2, 2, transposed=True).double()
+    with torch.no_grad():
+        up.weight.copy_(torchsparse_kernel_to_dense(kernel, transposed=True))
+    torch.testing.assert_close(up(coarse, target=fine).feats,
+                               _torchsparse_semantics(coarse.replace(coarse.feats.detach()), kernel, fine))
+
+
+def test_bad_configurations_are_rejected():
+    with pytest.raises(ValueError, match="odd kernel"):
+        SparseConv3d(2, 2, kernel_size=2)
+    with pytest.raises(ValueError, match="kernel 2"):
+        SparseConv3d(2, 2, kernel_size=3, stride=2)
+    with pytest.raises(ValueError, match="input channels"):
+        SparseConv3d(3, 2)(_random_sites(10, 2))
+    with pytest.raises(ValueError, match="not a cube"):
+        torchsparse_kernel_to_dense(torch.zeros(26, 2, 2))
