@@ -1,0 +1,106 @@
+"""``livepose report DIR...``: the paper's Table 1 and an F-score-over-time plot from run directories.
+
+Reads every metrics.json under the given run or multirun directories and writes, in
+``--out`` (default: the first DIR):
+
+- table.md and table.csv: one row per (method, integration, strategy), each metric the
+  mean over scenes (runs of one scene are averaged first), best per method in bold;
+- fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
+  strategy, one panel per method and scene, update events (events.jsonl) marked.
+
+The table is printed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+from livepose.core.evaluation.rundir import RunDir, find_runs
+from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table
+
+CSV_COLUMNS = ("method", "integration", "strategy", *AVERAGED_KEYS, "n_scenes", "n_runs", "scenes")
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_COLUMNS)
+        for r in rows:
+            w.writerow(["" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r[k]) for k in CSV_COLUMNS])
+
+
+def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
+    """One panel per (method, dataset, scene), one line per run (strategy); returns the number of lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels: "OrderedDict[tuple[str, str, str], list[RunDir]]" = OrderedDict()
+    for run in runs:
+        m = run.metrics
+        panels.setdefault((str(m.get("method")), str(m.get("dataset", "")), str(m.get("scene", ""))), []).append(run)
+    n = max(1, len(panels))
+    fig, axes = plt.subplots(n, 1, figsize=(8, 3.2 * n), squeeze=False)
+    n_lines = 0
+    for ax, (key, group) in zip(axes[:, 0], panels.items()):
+        order = list(STRATEGY_LABELS)
+        group = sorted(group, key=lambda r: (order.index(r.metrics["strategy"]) if r.metrics["strategy"] in order else len(order), str(r.path)))
+        for run in group:
+            ck = [c for c in (run.checkpoints or []) if c.get("fscore") is not None]
+            if not ck:
+                continue
+            ts = [c["t"] for c in ck]
+            fs = [c["fscore"] for c in ck]
+            label = STRATEGY_LABELS.get(run.metrics["strategy"], run.metrics["strategy"])
+            (line,) = ax.plot(ts, fs, label=label, linewidth=1.4)
+            n_lines += 1
+            upd = set(run.update_times)
+            marked = [(t, f) for t, f in zip(ts, fs) if t in upd]
+            if marked:
+                ax.plot([t for t, _ in marked], [f for _, f in marked], "v", color=line.get_color(), markersize=5, linestyle="none")
+        method, dataset, scene = key
+        ax.set_title(f"{method} on {dataset}:{scene}" if dataset else f"{method} on {scene}", fontsize=10)
+        ax.set_xlabel("time step (frame)")
+        ax.set_ylabel("F-score")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.plot([], [], "v", color="0.4", linestyle="none", label="update event")
+            ax.legend(fontsize=8, loc="lower right")
+        else:
+            ax.text(0.5, 0.5, "no checkpoints.csv with F-scores", ha="center", va="center", transform=ax.transAxes)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return n_lines
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="livepose report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dirs", nargs="+", help="run or multirun directories (searched recursively for metrics.json)")
+    parser.add_argument("--out", default=None, help="where to write table.md, table.csv, fscore_over_time.png (default: the first DIR)")
+    args = parser.parse_args(argv)
+    runs = find_runs(args.dirs)
+    out = Path(args.out) if args.out else Path(args.dirs[0])
+    if out.is_file():
+        out = out.parent
+    out.mkdir(parents=True, exist_ok=True)
+    rows = aggregate_rows([r.metrics for r in runs])
+    table = format_table(rows)
+    n_scenes = max(r["n_scenes"] for r in rows)
+    scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
+    note = f"{len(runs)} run(s); " + (f"mean over {n_scenes} scenes" if n_scenes > 1 else f"scene {scenes[0]}") + "; metrics in metres, latency per bundle."
+    (out / "table.md").write_text(f"{table}\n\n{note}\n")
+    write_csv(rows, out / "table.csv")
+    n_lines = plot_fscore_over_time(runs, out / "fscore_over_time.png")
+    print(table)
+    print()
+    print(note)
+    print(f"wrote {out / 'table.md'}, {out / 'table.csv'}, {out / 'fscore_over_time.png'} ({n_lines} curve(s))", file=sys.stderr)
+    return 0

@@ -1,0 +1,135 @@
+"""Reading run directories: metrics.json, checkpoints.csv, events.jsonl (written by the runner).
+
+Every reader raises ``DataFormatError`` naming the file (and line) and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from livepose.core.errors import DataFormatError
+
+__all__ = ["RunDir", "find_runs", "read_metrics", "read_checkpoints", "read_events"]
+
+REQUIRED_METRICS_KEYS = ("method", "strategy")
+
+
+def read_metrics(path: Path) -> dict[str, Any]:
+    """One run's metrics.json as a dict (it must hold a JSON object with method and strategy)."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot be read ({exc})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise DataFormatError(f"{path}: expected a JSON object of run metrics, got {type(data).__name__}")
+    missing = [k for k in REQUIRED_METRICS_KEYS if k not in data]
+    if missing:
+        raise DataFormatError(f"{path}: missing field(s) {missing} (a run's metrics.json names its method and strategy)")
+    return data
+
+
+def _float(value: str) -> Optional[float]:
+    if value is None or value == "":
+        return None
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
+def read_checkpoints(path: Path) -> list[dict[str, Any]]:
+    """checkpoints.csv rows with t (int), fscore etc. (float or None) and kinds (str)."""
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            if reader.fieldnames is None or "t" not in reader.fieldnames or "fscore" not in reader.fieldnames:
+                raise DataFormatError(f"{path}: line 1: expected a CSV header with at least 't' and 'fscore', got {reader.fieldnames}")
+            rows = []
+            for n, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for k, v in raw.items():
+                    if k in ("kinds",) or k is None:
+                        row[k or "_extra"] = v
+                        continue
+                    try:
+                        row[k] = int(v) if k == "t" else _float(v)
+                    except (TypeError, ValueError):
+                        raise DataFormatError(f"{path}: line {n}: field {k!r}: expected a number, got {v!r}") from None
+                if row.get("t") is None:
+                    raise DataFormatError(f"{path}: line {n}: field 't': expected the checkpoint's time step")
+                rows.append(row)
+            return rows
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot be read ({exc})") from None
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """events.jsonl: one JSON object per line with at least t and kind."""
+    out = []
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot be read ({exc})") from None
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            ev = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DataFormatError(f"{path}: line {n}: not valid JSON ({exc.msg})") from None
+        if not isinstance(ev, dict) or "t" not in ev or "kind" not in ev:
+            raise DataFormatError(f"{path}: line {n}: expected a JSON object with 't' and 'kind', got {line[:80]!r}")
+        out.append(ev)
+    return out
+
+
+@dataclass
+class RunDir:
+    """One run directory and what it holds."""
+
+    path: Path
+    metrics: dict[str, Any]
+    checkpoints: Optional[list[dict[str, Any]]] = None
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    @classmethod
+    def read(cls, metrics_path: Path) -> "RunDir":
+        run = cls(metrics_path.parent, read_metrics(metrics_path))
+        ck = metrics_path.parent / "checkpoints.csv"
+        if ck.is_file():
+            run.checkpoints = read_checkpoints(ck)
+        ev = metrics_path.parent / "events.jsonl"
+        if ev.is_file():
+            run.events = read_events(ev)
+        return run
+
+    @property
+    def update_times(self) -> list[int]:
+        """Time steps with an update event (a de- and re-integration)."""
+        return sorted({int(e["t"]) for e in self.events if e.get("kind") == "update"})
+
+
+def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
+    """Every run under ``dirs`` (a run directory, or a multirun / any folder above runs)."""
+    paths: list[Path] = []
+    for d in dirs:
+        p = Path(d)
+        if not p.exists():
+            raise DataFormatError(f"{p}: no such directory (expected a run or multirun directory)")
+        if p.is_file():
+            if p.name != "metrics.json":
+                raise DataFormatError(f"{p}: expected a run directory or a metrics.json file")
+            found = [p]
+        else:
+            found = sorted(p.rglob("metrics.json"))
+        paths.extend(q for q in found if q.resolve() not in {x.resolve() for x in paths})
+    if not paths:
+        raise DataFormatError(f"no metrics.json under {', '.join(str(d) for d in dirs)} (run `livepose run` first)")
+    return [RunDir.read(p) for p in paths]

@@ -1,0 +1,148 @@
+"""`livepose report` and format_table on hand-written run directories."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from livepose.core.cli import main as cli
+from livepose.core.evaluation import aggregate_rows, format_table
+
+BASE = dict(method="rgbd", integration="Linear (TSDF)", dataset="dvmvs", n_frames=40, n_keyframes=30, n_checkpoints=3, wall_s=1.0, recon_s=0.5, eval_s=0.4)
+STRATS = {
+    # strategy: (acc, comp, chamfer, prec, recall, fscore, latency new, latency update)
+    "no_updates": (0.09, 0.20, 0.145, 0.50, 0.40, 0.444, 100.0, 0.0),
+    "reintegrate": (0.08, 0.18, 0.130, 0.55, 0.45, 0.495, 110.0, 90.0),
+    "deintegrate": (0.06, 0.15, 0.105, 0.65, 0.55, 0.596, 105.0, 180.0),
+    "from_scratch": (0.06, 0.16, 0.110, 0.64, 0.54, 0.586, 104.0, 900.0),
+}
+KEYS = ("acc", "comp", "chamfer", "prec", "recall", "fscore", "latency_new_ms", "latency_update_ms")
+
+
+def _write_run(d: Path, strategy: str, scene: str = "hololens-000", scale: float = 1.0, update_ts=(20,)) -> Path:
+    d.mkdir(parents=True)
+    vals = dict(zip(KEYS, STRATS[strategy]))
+    vals = {k: (v * scale if k in ("acc", "comp", "chamfer") else v) for k, v in vals.items()}
+    (d / "metrics.json").write_text(json.dumps({**BASE, "strategy": strategy, "scene": scene, **vals}))
+    kinds = {10: "new", 20: "new;update" if strategy != "no_updates" else "new;skipped", 30: "new"}
+    with (d / "checkpoints.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "acc", "comp", "chamfer", "prec", "recall", "fscore", "n_pred_points", "n_gt_points", "eval_ms", "kinds"])
+        for i, t in enumerate((10, 20, 30)):
+            w.writerow([t, 0.1, 0.2, 0.15, 0.5, 0.5, vals["fscore"] - 0.05 * (2 - i), 100, 120, 12.5, kinds[t]])
+    events = [{"t": 10, "kind": "new", "bundle_id": 0, "frames": [0, 1], "update_distance": 0.0, "latency_ms": 5.0}]
+    for t in update_ts:
+        kind = "skipped" if strategy == "no_updates" else "update"
+        events.append({"t": t, "kind": kind, "bundle_id": 0, "frames": [0, 1], "update_distance": 0.5, "latency_ms": 7.0})
+    (d / "events.jsonl").write_text("\n".join(json.dumps(e) for e in events) + "\n")
+    return d
+
+
+def test_format_table_has_the_paper_layout_and_bolds_the_best_per_method():
+    rows = [{**BASE, "strategy": s, **dict(zip(KEYS, v))} for s, v in STRATS.items()]
+    rows.append({**BASE, "method": "other", "strategy": "deintegrate", **dict(zip(KEYS, STRATS["no_updates"]))})
+    text = format_table(rows)
+    lines = text.splitlines()
+    assert lines[0].split("|")[1:-1] == [
+        " Base method ", " Integration ", " Strategy ", " Acc↓ ", " Comp↓ ", " Chamfer↓ ", " Prec↑ ", " Recall↑ ", " F-score↑ ", " Latency new (ms) ", " Latency update (ms) "
+    ]
+    body = {line.split("|")[3].strip(): line for line in lines[2:6]}  # the rgbd rows
+    de = body["De-integration"]
+    assert "**0.596**" in de and "**0.105**" in de and "**0.060**" in de  # best fscore, chamfer, acc (tie with from_scratch)
+    assert "**0.060**" in body["From scratch"]  # the tie is bold on both rows
+    assert "**" not in body["No updates"]
+    assert "| 900 |" in body["From scratch"]  # latency: whole ms, not bold
+    # a method with a single row has nothing to compare: no bold
+    other = [line for line in lines if "other" in line]
+    assert len(other) == 1 and "**" not in other[0]
+    # rows follow the paper's strategy order; the method name only on its first row
+    strategies = [line.split("|")[3].strip() for line in lines[2:6]]
+    assert strategies == ["No updates", "Re-integration", "De-integration", "From scratch"]
+    assert [line.split("|")[1].strip() for line in lines[2:6]] == ["rgbd", "", "", ""]
+
+
+def test_missing_values_print_as_a_dash():
+    text = format_table([{"method": "m", "strategy": "deintegrate", "acc": None, "fscore": float("nan")}])
+    row = text.splitlines()[2]
+    assert row.count("–") == 8 and "nan" not in row.lower()  # None, NaN and absent values alike
+
+
+def test_aggregate_averages_scenes_not_runs():
+    a = {**BASE, "strategy": "deintegrate", "scene": "a", "acc": 0.1, "fscore": 0.5}
+    a2 = {**a, "acc": 0.3}  # the same scene run twice: averaged first (0.2)
+    b = {**BASE, "strategy": "deintegrate", "scene": "b", "acc": 0.4, "fscore": 0.7}
+    (row,) = aggregate_rows([a, a2, b])
+    assert row["acc"] == pytest.approx((0.2 + 0.4) / 2)
+    assert row["fscore"] == pytest.approx(0.6)
+    assert (row["n_scenes"], row["n_runs"]) == (2, 3)
+
+
+def test_report_on_a_multirun_dir_writes_table_csv_and_plot(tmp_path, capsys):
+    multi = tmp_path / "multirun"
+    for i, s in enumerate(STRATS):
+        _write_run(multi / f"{i}_rgbd_{s}", s)
+    assert cli(["report", str(multi)]) == 0
+    printed = capsys.readouterr().out
+    md = (multi / "table.md").read_text()
+    assert "| rgbd | Linear (TSDF) | No updates |" in md and "**0.596**" in md
+    assert "De-integration" in printed
+    with (multi / "table.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["strategy"] for r in rows] == list(STRATS)
+    assert float(rows[2]["fscore"]) == pytest.approx(0.596)
+    png = multi / "fscore_over_time.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_report_averages_over_scenes_and_writes_to_out(tmp_path):
+    for scene, scale in (("s1", 1.0), ("s2", 3.0)):
+        for s in ("no_updates", "deintegrate"):
+            _write_run(tmp_path / "runs" / scene / s, s, scene=scene, scale=scale)
+    out = tmp_path / "report"
+    assert cli(["report", str(tmp_path / "runs" / "s1"), str(tmp_path / "runs" / "s2"), "--out", str(out)]) == 0
+    with (out / "table.csv").open() as fh:
+        rows = {r["strategy"]: r for r in csv.DictReader(fh)}
+    assert float(rows["deintegrate"]["acc"]) == pytest.approx(0.06 * (1 + 3) / 2)
+    assert rows["deintegrate"]["n_scenes"] == "2"
+    assert "mean over 2 scenes" in (out / "table.md").read_text()
+
+
+def test_plot_marks_update_events(tmp_path, monkeypatch):
+    from livepose.core.commands import report
+    from livepose.core.evaluation.rundir import find_runs
+
+    _write_run(tmp_path / "a", "deintegrate", update_ts=(20, 30))
+    _write_run(tmp_path / "b", "no_updates", update_ts=(20,))
+    runs = find_runs([tmp_path])
+    assert {str(r.path.name): r.update_times for r in runs} == {"a": [20, 30], "b": []}  # skipped is not an update
+    assert report.plot_fscore_over_time(runs, tmp_path / "p.png") == 2
+
+
+def test_report_errors_name_the_file(tmp_path, capsys):
+    assert cli(["report", str(tmp_path / "nowhere")]) == 1
+    assert "nowhere" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert cli(["report", str(tmp_path / "empty")]) == 1
+    assert "no metrics.json" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "metrics.json").write_text('{"method": "rgbd",\n "strategy": }')
+    assert cli(["report", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "metrics.json" in err and "line 2" in err
+    (bad / "metrics.json").write_text('{"method": "rgbd"}')
+    assert cli(["report", str(bad)]) == 1
+    assert "strategy" in capsys.readouterr().err
+    run = _write_run(tmp_path / "badcsv", "deintegrate")
+    (run / "checkpoints.csv").write_text("t,fscore,kinds\n10,0.5,new\n20,oops,new\n")
+    assert cli(["report", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "checkpoints.csv" in err and "line 3" in err and "fscore" in err
+    run2 = _write_run(tmp_path / "badevents", "deintegrate")
+    (run2 / "events.jsonl").write_text('{"t": 1, "kind": "new"}\n{"t": 2}\n')
+    assert cli(["report", str(run2)]) == 1
+    err = capsys.readouterr().err
+    assert "events.jsonl" in err and "line 2" in err
