@@ -1,0 +1,2 @@
+# On update, integrate the bundle again at its new poses without removing the stale contribution (naive baseline).
+name: reintegrate
