@@ -82,9 +82,11 @@ def test_a_plugin_adds_a_strategy():
     with pytest.raises(UnknownNameError, match="unknown strategy 'even_only'; installed strateg.*: .*deintegrate"):
         OnlineSession(count_parts(), "even_only", {})
     plugins.register_plugin(StrategyPlugin(), name="strategy-plugin")
-    s = OnlineSession(count_parts(), "even_only", {"bundle_size": 2})
+    s = OnlineSession(count_parts(), "even_only", {"bundle_size": 2, "update_threshold_m": 0.2})
     assert s.strategy.name == "even_only"
     assert {"no_updates", "reintegrate", "deintegrate", "from_scratch", "even_only"} <= set(plugins.registry("strategy"))
-    poses, updates = _random_walk(seed=2, n=20)
+    poses, updates = _random_walk(seed=2)
     _feed(s, poses, updates)
-    assert any(op == "-" for op, _, _ in s.reconstruction.calls)
+    removed = {b for op, b, _ in s.reconstruction.calls if op == "-"}
+    assert removed and all(b % 2 == 0 for b in removed)
+    assert s.counts["update"] > len(removed)  # odd bundles' updates were issued but left alone
