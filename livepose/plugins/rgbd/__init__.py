@@ -1,8 +1,26 @@
-"""The `rgbd` method plugin (not implemented yet: registers nothing)."""
+"""The `rgbd` method plugin: sensor depth fused into the core TSDF, exact de-integration.
 
-from livepose import hookimpl
+Registered through the ``livepose`` entry-point group (``pyproject.toml``), exactly as a
+third-party method would be; see docs/writing_a_method.md, which uses it as the example.
+"""
+
+from livepose import MethodSpec, hookimpl
+
+
+def _build(cfg):
+    from livepose.plugins.rgbd.method import build
+
+    return build(cfg)
 
 
 @hookimpl
 def register_methods():
-    return []
+    return [
+        MethodSpec(
+            name="rgbd",
+            description="RGB-D sensor depth fused into a TSDF (BundleFusion-style); exact de-integration",
+            build=_build,
+            deintegration="exact",
+            needs_depth=True,
+        )
+    ]

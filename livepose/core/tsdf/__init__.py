@@ -1,0 +1,8 @@
+"""The TSDF engine: sparse voxel blocks, exact de-integration, marching-cubes meshes.
+
+A leaf of livepose: it imports nothing of the methods, the scheduler or the plugins.
+"""
+
+from livepose.core.tsdf.volume import TSDFVolume
+
+__all__ = ["TSDFVolume"]

@@ -1,0 +1,443 @@
+"""A sparse-block TSDF volume with exact de-integration.
+
+Layout: the scene is cut into cubes of ``block_size``^3 voxels ("blocks"); a Python
+dict maps a block's packed coordinate key to a slot in flat pools (one row per block):
+``tsdf_sum`` (int64), ``weight_sum`` (int32) and optionally ``color_sum`` (int64, RGB).
+Only blocks that some frame's truncation band passed through are allocated, so memory
+follows the observed surface; a block whose weights all return to 0 is freed.
+
+Voxel ``ijk`` (int64) has its centre at ``ijk * voxel_size`` in world coordinates.
+The fusion rule is the projective one of NeuralRecon/DeepVideoMVS (Andy Zeng's
+tsdf-fusion): ``dist = min(1, (d - z) / trunc)`` for voxels with ``d - z >= -trunc``,
+running average tsdf' = (tsdf*W + w*dist) / (W + w); positive in front of the surface,
+normalised by the truncation distance ``trunc = trunc_voxels * voxel_size``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from livepose.core.errors import DataFormatError
+from livepose.core.tsdf import _kernels as K_
+
+__all__ = ["TSDFVolume"]
+
+_FORMAT = "livepose-tsdf/1"
+
+
+def _check_intrinsics(intrinsics: Any) -> np.ndarray:
+    k = np.ascontiguousarray(np.asarray(intrinsics, dtype=np.float64))
+    if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise ValueError(f"intrinsics: expected a finite (3, 3) pinhole matrix with fx, fy > 0, got {k!r}")
+    return k
+
+
+def _check_pose(pose: Any) -> np.ndarray:
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (4, 4):
+        raise ValueError(f"pose: expected a 4x4 camera-to-world matrix, got shape {tuple(p.shape)}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"pose: expected a finite 4x4 camera-to-world matrix, got non-finite values:\n{p}")
+    return np.ascontiguousarray(p)
+
+
+class TSDFVolume:
+    """Sparse voxel-block TSDF whose :meth:`deintegrate` exactly undoes :meth:`integrate`.
+
+    Args:
+        voxel_size: voxel edge in metres.
+        trunc_voxels: truncation distance in voxels (trunc = trunc_voxels * voxel_size).
+        max_depth: depth beyond this (metres) is ignored, as if invalid.
+        depth_scale: uint16 depth maps are divided by this to get metres (1000 = mm).
+        block_size: voxels per block edge.
+        color: also average an RGB colour per voxel (mesh vertex colours).
+
+    Weights are stored in units of 1/256: a weight is rounded to that grid, and the
+    same weight must be given to :meth:`deintegrate` as to :meth:`integrate`.
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.04,
+        trunc_voxels: float = 3.0,
+        max_depth: float = 3.0,
+        depth_scale: float = 1.0,
+        block_size: int = 8,
+        color: bool = False,
+    ) -> None:
+        if not (math.isfinite(voxel_size) and voxel_size > 0):
+            raise ValueError(f"voxel_size: expected a positive number of metres, got {voxel_size!r}")
+        if not (math.isfinite(trunc_voxels) and trunc_voxels > 0):
+            raise ValueError(f"trunc_voxels: expected a positive number of voxels, got {trunc_voxels!r}")
+        if not (max_depth > 0):
+            raise ValueError(f"max_depth: expected a positive number of metres, got {max_depth!r}")
+        if not (math.isfinite(depth_scale) and depth_scale > 0):
+            raise ValueError(f"depth_scale: expected a positive number, got {depth_scale!r}")
+        if int(block_size) != block_size or not 2 <= int(block_size) <= 32:
+            raise ValueError(f"block_size: expected an integer in 2..32, got {block_size!r}")
+        self.voxel_size = float(voxel_size)
+        self.trunc_voxels = float(trunc_voxels)
+        self.max_depth = float(max_depth)
+        self.depth_scale = float(depth_scale)
+        self.block_size = int(block_size)
+        self.color = bool(color)
+        self._clear(capacity=64)
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def trunc(self) -> float:
+        """Truncation distance in metres."""
+        return self.trunc_voxels * self.voxel_size
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of allocated blocks (each holds at least one observed voxel)."""
+        return len(self._index)
+
+    def memory_bytes(self) -> int:
+        """Bytes of the voxel pools (allocated capacity) plus the block index."""
+        pools = self._tsdf_sum.nbytes + self._weight_sum.nbytes + self._coords.nbytes
+        if self._color_sum is not None:
+            pools += self._color_sum.nbytes
+        return int(pools + 100 * len(self._index))  # ~100 B per dict entry
+
+    # ------------------------------------------------------------------ storage
+
+    def _clear(self, capacity: int) -> None:
+        m = self.block_size**3
+        self._index: dict[int, int] = {}
+        self._coords = np.zeros((capacity, 3), dtype=np.int64)
+        self._tsdf_sum = np.zeros((capacity, m), dtype=np.int64)
+        self._weight_sum = np.zeros((capacity, m), dtype=np.int32)
+        self._color_sum = np.zeros((capacity, m, 3), dtype=np.int64) if self.color else None
+        self._free: list[int] = list(range(capacity - 1, -1, -1))
+
+    def _grow(self, needed: int) -> None:
+        old = self._coords.shape[0]
+        new = max(old * 2, old + needed, 64)
+
+        def grow(a: np.ndarray) -> np.ndarray:
+            out = np.zeros((new,) + a.shape[1:], dtype=a.dtype)
+            out[:old] = a
+            return out
+
+        self._coords = grow(self._coords)
+        self._tsdf_sum = grow(self._tsdf_sum)
+        self._weight_sum = grow(self._weight_sum)
+        if self._color_sum is not None:
+            self._color_sum = grow(self._color_sum)
+        self._free.extend(range(new - 1, old - 1, -1))
+
+    def _release(self, keys: list[int], slots: np.ndarray) -> None:
+        """Forget blocks (their sums are already all zero)."""
+        for key, slot in zip(keys, slots.tolist()):
+            del self._index[key]
+            self._tsdf_sum[slot] = 0
+            self._weight_sum[slot] = 0
+            if self._color_sum is not None:
+                self._color_sum[slot] = 0
+            self._free.append(slot)
+
+    # ------------------------------------------------------------------ fusion
+
+    def _prepare(self, depth: Any, intrinsics: Any, pose: Any, weight: float, color: Any):
+        d = np.asarray(depth)
+        if d.ndim != 2:
+            raise ValueError(f"depth: expected an (H, W) map, got shape {tuple(d.shape)}")
+        if d.dtype == np.uint16:
+            d = d.astype(np.float32) / np.float32(self.depth_scale)
+        elif not np.issubdtype(d.dtype, np.floating):
+            raise ValueError(f"depth: expected float metres or uint16 (divided by depth_scale), got dtype {d.dtype}")
+        d = np.ascontiguousarray(d, dtype=np.float32)
+        k = _check_intrinsics(intrinsics)
+        p = _check_pose(pose)
+        if not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"weight: expected a positive number, got {weight!r}")
+        wq = int(round(weight * K_.WEIGHT_SCALE))
+        if not 1 <= wq <= (1 << 20):
+            raise ValueError(f"weight: expected a value in [{1 / K_.WEIGHT_SCALE}, {1 << 12}], got {weight!r}")
+        if color is not None and self.color:
+            c = np.asarray(color)
+            if c.shape != d.shape + (3,) or c.dtype != np.uint8:
+                raise ValueError(
+                    f"color: expected uint8 (H, W, 3) = {d.shape + (3,)} like the depth map, got {c.dtype} {tuple(c.shape)}"
+                )
+            c = np.ascontiguousarray(c)
+        else:
+            c = np.zeros((1, 1, 3), dtype=np.uint8)
+        return d, k, p, wq, c
+
+    def _touched_keys(self, depth: np.ndarray, k: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """Sorted unique keys of the blocks this frame's truncation band touches."""
+        block_m = self.block_size * self.voxel_size
+        # sample pixels so that neighbours are < 1/4 block apart at max_depth
+        pixel_m = max(self.max_depth, 1e-6) / max(k[0, 0], k[1, 1])
+        stride = int(min(8, max(1, block_m / pixel_m / 4)))
+        n_samples = int(math.ceil(2 * self.trunc / (block_m / 2))) + 1
+        keys = K_.touched_block_keys(
+            depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, n_samples
+        )
+        keys = keys[keys >= 0]
+        return np.unique(keys)
+
+    def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
+        world_to_cam = np.ascontiguousarray(np.linalg.inv(pose))
+        color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int64)
+        use_color = self._color_sum is not None and c.shape[0] > 1
+        return K_.update_blocks(
+            slots, self._coords, self._tsdf_sum, self._weight_sum, color_sum, d, c, use_color, k,
+            world_to_cam, self.voxel_size, self.block_size, self.trunc, self.max_depth, wq,
+        )
+
+    def integrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None) -> None:
+        """Fuse one depth map.
+
+        Args:
+            depth: (H, W) float32 metres, 0 = invalid; uint16 is divided by ``depth_scale``.
+            intrinsics: (3, 3) pinhole matrix of the depth map.
+            pose: (4, 4) camera-to-world (metres, OpenCV axes).
+            weight: the frame's weight (stored in units of 1/256).
+            color: optional (H, W, 3) uint8 RGB aligned with the depth (used when ``color=True``).
+        """
+        d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
+        keys = self._touched_keys(d, k, p)
+        if keys.size == 0:
+            return
+        key_list = keys.tolist()
+        index = self._index
+        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        new = np.flatnonzero(slots < 0)
+        if new.size:
+            if new.size > len(self._free):
+                self._grow(new.size - len(self._free))
+            free = self._free
+            new_slots = np.array([free.pop() for _ in range(new.size)], dtype=np.int64)
+            slots[new] = new_slots
+            self._coords[new_slots] = K_.unpack_keys(keys[new])
+            for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
+                index[key] = slot
+        stats = self._run(slots, d, k, p, c, wq)
+        # new blocks that no voxel centre of this frame landed in are not kept
+        empty_new = new[stats[new, 2] == 0]
+        if empty_new.size:
+            self._release([key_list[i] for i in empty_new.tolist()], slots[empty_new])
+
+    def deintegrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None) -> None:
+        """Remove a frame fused earlier: the same arguments as its :meth:`integrate` call.
+
+        ``pose`` is the (4, 4) camera-to-world (metres, OpenCV axes) the frame was
+        integrated with. Voxels whose weight returns to 0 become unobserved; blocks with
+        no observed voxel left are freed. Raises ``ValueError`` (and leaves the volume
+        unchanged) when the frame was evidently never integrated (a weight would go
+        negative).
+        """
+        d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
+        keys = self._touched_keys(d, k, p)
+        if keys.size == 0:
+            return
+        key_list = keys.tolist()
+        index = self._index
+        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        present = np.flatnonzero(slots >= 0)
+        slots = slots[present]
+        stats = self._run(slots, d, k, p, c, -wq)
+        if stats[:, 1].any():
+            self._run(slots, d, k, p, c, wq)  # integer sums: this restores the state exactly
+            raise ValueError(
+                "deintegrate: this frame (depth, intrinsics, pose, weight) was not integrated into this volume; "
+                f"{int(stats[:, 1].sum())} voxel weights would become negative. Pass the pose it was integrated with."
+            )
+        dead = np.flatnonzero(stats[:, 2] == 0)
+        if dead.size:
+            self._release([key_list[present[i]] for i in dead.tolist()], slots[dead])
+
+    # ------------------------------------------------------------------ read-out
+
+    def _sorted_slots(self) -> tuple[np.ndarray, np.ndarray]:
+        keys = np.fromiter(self._index.keys(), dtype=np.int64, count=len(self._index))
+        slots = np.fromiter(self._index.values(), dtype=np.int64, count=len(self._index))
+        order = np.argsort(keys, kind="stable")
+        return keys[order], slots[order]
+
+    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Observed voxels, sorted by (i, j, k).
+
+        Returns:
+            ijk (M, 3) int64 voxel indices (centre at ``ijk * voxel_size``),
+            tsdf (M,) float32 in units of the truncation (positive in front),
+            weight (M,) float32 accumulated weight.
+        """
+        _, slots = self._sorted_slots()
+        if slots.size == 0:
+            return np.zeros((0, 3), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        tsdf, observed = K_.read_tsdf(slots, self._tsdf_sum, self._weight_sum)
+        B = self.block_size
+        local = np.stack(np.meshgrid(np.arange(B), np.arange(B), np.arange(B), indexing="ij"), -1).reshape(-1, 3)
+        ijk = (self._coords[slots][:, None, :] * B + local[None]).reshape(-1, 3)
+        weight = self._weight_sum[slots].reshape(-1).astype(np.float32) / np.float32(K_.WEIGHT_SCALE)
+        obs = observed.reshape(-1)
+        ijk, tsdf, weight = ijk[obs], tsdf.reshape(-1)[obs], weight[obs]
+        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+        return ijk[order], tsdf[order], weight[order]
+
+    def voxel_colors(self) -> np.ndarray:
+        """(M, 3) float32 RGB (0..255) of the observed voxels, in the order of :meth:`voxels`."""
+        if self._color_sum is None:
+            raise ValueError("voxel_colors: this volume was made with color=False")
+        _, slots = self._sorted_slots()
+        if slots.size == 0:
+            return np.zeros((0, 3), np.float32)
+        B = self.block_size
+        local = np.stack(np.meshgrid(np.arange(B), np.arange(B), np.arange(B), indexing="ij"), -1).reshape(-1, 3)
+        ijk = (self._coords[slots][:, None, :] * B + local[None]).reshape(-1, 3)
+        w = self._weight_sum[slots].reshape(-1)
+        obs = w > 0
+        rgb = self._color_sum[slots].reshape(-1, 3)[obs] / w[obs, None].astype(np.float64)
+        ijk = ijk[obs]
+        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+        return rgb[order].astype(np.float32)
+
+    def is_observed(self, points: Any) -> np.ndarray:
+        """(N,) bool: whether the voxel nearest to each world point (N, 3) has weight > 0."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        ijk = np.floor(pts / self.voxel_size + 0.5).astype(np.int64)
+        B = self.block_size
+        blocks = np.floor_divide(ijk, B)
+        local = ijk - blocks * B
+        keys = K_.pack_keys(blocks).tolist()
+        slots = np.fromiter((self._index.get(k, -1) for k in keys), dtype=np.int64, count=len(keys))
+        out = np.zeros(len(keys), dtype=bool)
+        hit = slots >= 0
+        if hit.any():
+            idx = (local[hit, 0] * B + local[hit, 1]) * B + local[hit, 2]
+            out[hit] = self._weight_sum[slots[hit], idx] > 0
+        return out
+
+    def extract_mesh(self):
+        """Marching cubes over the observed voxels -> ``trimesh.Trimesh`` (world metres).
+
+        A cube is meshed only when all 8 of its corner voxels are observed, so no face
+        lies on the boundary of unobserved space. Vertex colours when ``color=True``.
+        """
+        from livepose.core.tsdf.mesh import extract_mesh
+
+        return extract_mesh(self)
+
+    # ------------------------------------------------------------------ copy / state
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "voxel_size": self.voxel_size,
+            "trunc_voxels": self.trunc_voxels,
+            "max_depth": self.max_depth,
+            "depth_scale": self.depth_scale,
+            "block_size": self.block_size,
+            "color": self.color,
+        }
+
+    def copy(self) -> "TSDFVolume":
+        """An independent deep copy."""
+        out = TSDFVolume(**self.params())
+        out._index = dict(self._index)
+        out._coords = self._coords.copy()
+        out._tsdf_sum = self._tsdf_sum.copy()
+        out._weight_sum = self._weight_sum.copy()
+        out._color_sum = None if self._color_sum is None else self._color_sum.copy()
+        out._free = list(self._free)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """Parameters and the allocated blocks, sorted by block key (plain numpy arrays)."""
+        _, slots = self._sorted_slots()
+        state: dict[str, Any] = {
+            "format": _FORMAT,
+            "params": self.params(),
+            "dist_scale": K_.DIST_SCALE,
+            "weight_scale": K_.WEIGHT_SCALE,
+            "block_coords": self._coords[slots].copy(),
+            "tsdf_sum": self._tsdf_sum[slots].copy(),
+            "weight_sum": self._weight_sum[slots].copy(),
+        }
+        if self._color_sum is not None:
+            state["color_sum"] = self._color_sum[slots].copy()
+        return state
+
+    def load_state_dict(self, state: Mapping[str, Any], source: str = "state_dict") -> None:
+        """Restore :meth:`state_dict` output (parameters included)."""
+        def need(key: str) -> Any:
+            if key not in state:
+                raise DataFormatError(f"{source}: missing field {key!r} of a TSDFVolume state")
+            return state[key]
+
+        if need("format") != _FORMAT:
+            raise DataFormatError(f"{source}: field 'format' is {state['format']!r}, expected {_FORMAT!r}")
+        if int(need("dist_scale")) != K_.DIST_SCALE or int(need("weight_scale")) != K_.WEIGHT_SCALE:
+            raise DataFormatError(f"{source}: fields 'dist_scale'/'weight_scale' do not match this engine")
+        params = dict(need("params"))
+        try:
+            TSDFVolume.__init__(self, **params)
+        except TypeError as exc:
+            raise DataFormatError(f"{source}: field 'params' is not a TSDFVolume parameter set: {exc}") from exc
+        coords = np.asarray(need("block_coords"), dtype=np.int64)
+        m = self.block_size**3
+        n = coords.shape[0] if coords.ndim == 2 else -1
+        arrays = {"tsdf_sum": (np.int64, (n, m)), "weight_sum": (np.int32, (n, m))}
+        if self.color:
+            arrays["color_sum"] = (np.int64, (n, m, 3))
+        if coords.ndim != 2 or coords.shape[1] != 3:
+            raise DataFormatError(f"{source}: field 'block_coords' must be (N, 3), got {tuple(coords.shape)}")
+        got = {}
+        for key, (dtype, shape) in arrays.items():
+            a = np.asarray(need(key))
+            if a.shape != shape:
+                raise DataFormatError(f"{source}: field {key!r} must have shape {shape}, got {tuple(a.shape)}")
+            got[key] = a.astype(dtype)
+        if (got["weight_sum"] < 0).any():
+            raise DataFormatError(f"{source}: field 'weight_sum' holds negative weights")
+        self._clear(capacity=max(64, n))
+        self._coords[:n] = coords
+        self._tsdf_sum[:n] = got["tsdf_sum"]
+        self._weight_sum[:n] = got["weight_sum"]
+        if self.color:
+            self._color_sum[:n] = got["color_sum"]
+        keys = K_.pack_keys(coords).tolist()
+        if len(set(keys)) != n:
+            raise DataFormatError(f"{source}: field 'block_coords' lists a block twice")
+        self._index = dict(zip(keys, range(n)))
+        self._free = list(range(self._coords.shape[0] - 1, n - 1, -1))
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the volume to ``path`` (an ``.npz`` file)."""
+        state = self.state_dict()
+        arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+        meta = {k: v for k, v in state.items() if not isinstance(v, np.ndarray)}
+        with open(path, "wb") as fh:
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TSDFVolume":
+        """Read a volume written by :meth:`save`."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                state = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise DataFormatError(f"{path}: not a TSDF volume file ({exc})") from exc
+        if "meta" not in state:
+            raise DataFormatError(f"{path}: missing field 'meta' of a TSDF volume file")
+        meta = json.loads(str(state.pop("meta")))
+        state.update(meta)
+        vol = cls()
+        vol.load_state_dict(state, source=str(path))
+        return vol
+
+    def __repr__(self) -> str:
+        return (
+            f"TSDFVolume(voxel_size={self.voxel_size}, trunc_voxels={self.trunc_voxels}, max_depth={self.max_depth}, "
+            f"block_size={self.block_size}, color={self.color}, n_blocks={self.n_blocks})"
+        )

@@ -1,0 +1,102 @@
+"""The rgbd method plugin: registration, build from its yaml, exact F-, checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+import livepose
+from livepose import Bundle, Frame
+from livepose.core.errors import ConfigError
+from livepose.core.plugins import get_method
+
+CONFIG = Path(livepose.__file__).parent / "configs" / "method" / "rgbd.yaml"
+K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+
+
+def wall_frame(index: int, dist: float) -> Frame:
+    """A camera ``dist`` metres in front of a fronto-parallel wall with a step in it."""
+    depth = np.full((48, 64), dist, np.float32)
+    depth[:, 40:] -= 0.3
+    image = np.zeros((48, 64, 3), np.uint8)
+    image[..., 0] = 30 + index * 20
+    return Frame(index=index, image=image, intrinsics=K, depth=depth)
+
+
+def bundle(bid: int, frames: list[Frame], shift: float = 0.0) -> Bundle:
+    poses = []
+    for f in frames:
+        p = np.eye(4)
+        p[0, 3] = 0.05 * f.index + shift
+        poses.append(p)
+    return Bundle(bid, frames, np.stack(poses))
+
+
+@pytest.fixture()
+def parts():
+    return get_method("rgbd").build(OmegaConf.load(CONFIG))
+
+
+def test_rgbd_is_registered_with_exact_deintegration():
+    spec = get_method("rgbd")
+    assert spec.deintegration == "exact" and spec.needs_depth
+    cfg = OmegaConf.load(CONFIG)
+    assert cfg.name == "rgbd" and cfg.voxel_size == 0.04 and cfg.trunc_voxels == 3 and cfg.color is True
+
+
+def test_build_gives_tsdf_parts(parts):
+    assert parts.info["integration"] == "linear (TSDF)"
+    rec = parts.new_reconstruction()
+    assert rec.volume.voxel_size == 0.04 and rec.volume.color
+    assert len(rec.extract_mesh().faces) == 0
+
+
+def test_deintegrating_a_bundle_restores_the_state_exactly(parts):
+    rec = parts.new_reconstruction()
+    keep = bundle(0, [wall_frame(0, 1.5), wall_frame(1, 1.6)])
+    stale = bundle(1, [wall_frame(2, 1.4), wall_frame(3, 1.5)], shift=0.1)
+    parts.integrator.integrate(rec, keep)
+    ref = rec.state_dict()["volume"]
+    parts.integrator.integrate(rec, stale)
+    assert rec.volume.n_blocks > 0
+    parts.deintegrator.deintegrate(rec, stale)
+    got = rec.state_dict()["volume"]
+    for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(ref[key], got[key])
+    # re-integrated with corrected poses: the same as integrating those poses directly
+    fixed = bundle(1, stale.frames, shift=0.0)
+    parts.integrator.integrate(rec, fixed)
+    direct = parts.new_reconstruction()
+    parts.integrator.integrate(direct, keep)
+    parts.integrator.integrate(direct, fixed)
+    np.testing.assert_array_equal(rec.state_dict()["volume"]["tsdf_sum"], direct.state_dict()["volume"]["tsdf_sum"])
+    mesh = rec.extract_mesh()
+    assert len(mesh.faces) > 0 and mesh.visual.vertex_colors.shape[0] == len(mesh.vertices)
+
+
+def test_checkpoint_round_trip(parts):
+    rec = parts.new_reconstruction()
+    parts.integrator.integrate(rec, bundle(0, [wall_frame(0, 1.5)]))
+    other = parts.new_reconstruction()
+    other.load_state_dict(rec.state_dict())
+    assert other.memory_bytes() > 0
+    np.testing.assert_array_equal(other.volume.voxels()[1], rec.volume.voxels()[1])
+
+
+def test_missing_depth_is_a_clear_error(parts):
+    frame = wall_frame(0, 1.5)
+    frame.depth = None
+    frame.name = "img_0007"
+    with pytest.raises(ValueError, match="needs sensor depth.*img_0007"):
+        parts.integrator.integrate(parts.new_reconstruction(), bundle(3, [frame]))
+
+
+@pytest.mark.parametrize("field,value", [("voxel_size", -1), ("trunc_voxels", "abc"), ("color", "yes"), ("block_size", 1)])
+def test_bad_config_names_the_field(field, value):
+    cfg = OmegaConf.load(CONFIG)
+    cfg[field] = value
+    with pytest.raises(ConfigError, match=f"method.{field}"):
+        get_method("rgbd").build(cfg)

@@ -1,0 +1,312 @@
+"""The TSDF engine: fusion rule, exact de-integration, block freeing, meshes, state, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from livepose.core.errors import DataFormatError
+from livepose.core.tsdf import TSDFVolume
+
+H, W = 60, 80
+K = np.array([[60.0, 0.0, 39.5], [0.0, 60.0, 29.5], [0.0, 0.0, 1.0]])
+SPHERE_C = np.array([0.1, 0.1, 2.0])
+SPHERE_R = 0.45
+WALL_Z = 2.9
+
+
+def look_pose(eye, target=(0.0, 0.1, 2.2)) -> np.ndarray:
+    """4x4 camera-to-world (OpenCV axes) at ``eye`` looking at ``target``."""
+    eye = np.asarray(eye, float)
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)  # y down: x = down x forward would flip; this gives x right
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+    return pose
+
+
+def render(pose: np.ndarray):
+    """Depth (H, W) float32 metres and RGB (H, W, 3) uint8 of a sphere before a wall."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    dirs = rays_cam @ pose[:3, :3].T  # world direction per unit camera z
+    o = pose[:3, 3]
+    t_wall = np.where(dirs[..., 2] > 1e-9, (WALL_Z - o[2]) / np.where(dirs[..., 2] > 1e-9, dirs[..., 2], 1), np.inf)
+    oc = o - SPHERE_C
+    a = (dirs**2).sum(-1)
+    b = 2 * (dirs @ oc)
+    c = oc @ oc - SPHERE_R**2
+    disc = b * b - 4 * a * c
+    t_sph = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+    t_sph = np.where(t_sph > 0, t_sph, np.inf)
+    depth = np.minimum(t_wall, t_sph)  # camera z, since dirs have unit camera z
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[..., 0] = np.where(t_sph < t_wall, 200, 40)
+    rgb[..., 1] = (u * 3 % 256).astype(np.uint8)
+    rgb[..., 2] = (v * 4 % 256).astype(np.uint8)
+    return depth, rgb
+
+
+def make_frames(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for _ in range(n):
+        eye = np.array([0.0, 0.0, 0.0]) + rng.uniform([-0.6, -0.3, -0.3], [0.6, 0.3, 0.3])
+        pose = look_pose(eye, target=SPHERE_C + rng.normal(0, 0.1, 3))
+        depth, rgb = render(pose)
+        frames.append((depth, rgb, pose))
+    return frames
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return make_frames(8, seed=0)
+
+
+def new_volume(**kw) -> TSDFVolume:
+    args = dict(voxel_size=0.05, trunc_voxels=3.0, max_depth=3.5, block_size=8, color=True)
+    args.update(kw)
+    return TSDFVolume(**args)
+
+
+def fuse(frames, indices, vol=None, weights=None):
+    vol = vol or new_volume()
+    for i in indices:
+        d, c, p = frames[i]
+        vol.integrate(d, K, p, weight=1.0 if weights is None else weights[i], color=c)
+    return vol
+
+
+def assert_same_volume(a: TSDFVolume, b: TSDFVolume) -> None:
+    ia, ta, wa = a.voxels()
+    ib, tb, wb = b.voxels()
+    assert a.n_blocks == b.n_blocks
+    np.testing.assert_array_equal(ia, ib)
+    np.testing.assert_allclose(ta, tb, atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(wa, wb)
+    sa, sb = a.state_dict(), b.state_dict()
+    np.testing.assert_array_equal(sa["block_coords"], sb["block_coords"])
+    if a.color:
+        np.testing.assert_allclose(a.voxel_colors(), b.voxel_colors(), atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- exactness
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_deintegrating_a_random_subset_equals_fusing_the_rest(frames, seed):
+    rng = np.random.default_rng(seed)
+    weights = rng.choice([0.5, 1.0, 2.0], size=len(frames))
+    vol = fuse(frames, range(len(frames)), weights=weights)
+    removed = rng.choice(len(frames), size=rng.integers(1, len(frames)), replace=False)
+    for i in rng.permutation(removed):
+        d, c, p = frames[i]
+        vol.deintegrate(d, K, p, weight=weights[i], color=c)
+    kept = [i for i in range(len(frames)) if i not in set(removed.tolist())]
+    assert_same_volume(vol, fuse(frames, kept, weights=weights))
+
+
+def test_integrate_then_deintegrate_one_frame_is_the_identity(frames):
+    vol = fuse(frames, [0, 1, 2])
+    before = vol.state_dict()
+    d, c, p = frames[5]
+    vol.integrate(d, K, p, weight=0.75, color=c)
+    assert vol.n_blocks >= before["block_coords"].shape[0]
+    vol.deintegrate(d, K, p, weight=0.75, color=c)
+    after = vol.state_dict()
+    for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(before[key], after[key])
+
+
+def test_deintegrating_everything_frees_every_block(frames):
+    vol = fuse(frames, range(4))
+    assert vol.n_blocks > 0 and vol.voxels()[0].shape[0] > 0
+    for i in (2, 0, 3, 1):
+        d, c, p = frames[i]
+        vol.deintegrate(d, K, p, color=c)
+    assert vol.n_blocks == 0
+    assert vol.voxels()[0].shape == (0, 3)
+    assert len(vol.extract_mesh().faces) == 0
+
+
+def test_deintegrating_a_frame_never_integrated_fails_and_changes_nothing(frames):
+    vol = fuse(frames, [0])
+    before = vol.state_dict()
+    d, c, p = frames[0]
+    moved = p.copy()
+    moved[:3, 3] += [0.03, 0.0, 0.0]
+    with pytest.raises(ValueError, match="not integrated"):
+        vol.deintegrate(d, K, moved, color=c)
+    after = vol.state_dict()
+    for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(before[key], after[key])
+
+
+# ----------------------------------------------------------------------------- fusion rule
+
+
+def reference_dist(vol: TSDFVolume, ijk: np.ndarray, depth, pose):
+    """Per voxel: the projective truncated distance of one frame and whether it counts."""
+    centres = ijk * vol.voxel_size
+    w2c = np.linalg.inv(pose)
+    cam = centres @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = np.floor(K[0, 0] * cam[:, 0] / z + K[0, 2] + 0.5)
+        py = np.floor(K[1, 1] * cam[:, 1] / z + K[1, 2] + 0.5)
+    inside = (z > 0) & (px >= 0) & (px < W) & (py >= 0) & (py < H)
+    d = np.zeros_like(z)
+    d[inside] = depth[py[inside].astype(int), px[inside].astype(int)]
+    trunc = vol.trunc
+    valid = inside & (d > 0) & (d <= vol.max_depth) & (d - z >= -trunc)
+    return np.minimum(1.0, (d - z) / trunc), valid
+
+
+def test_running_average_matches_the_formula(frames):
+    vol = new_volume(color=False)
+    (d0, _, p0), (d1, _, p1) = frames[0], frames[3]
+    vol.integrate(d0, K, p0, weight=1.0)
+    ijk, tsdf, weight = vol.voxels()
+    ref0, valid0 = reference_dist(vol, ijk, d0, p0)
+    assert valid0.all() and np.all(weight == 1.0)
+    np.testing.assert_allclose(tsdf, ref0, atol=1e-4)
+    # every voxel near the surface that the frame sees is allocated (the band is covered)
+    surf = vol.voxels()[0][np.abs(tsdf) < 0.99]
+    assert surf.shape[0] > 200
+
+    vol.integrate(d1, K, p1, weight=2.0)
+    ijk, tsdf, weight = vol.voxels()
+    ref0, valid0 = reference_dist(vol, ijk, d0, p0)
+    ref1, valid1 = reference_dist(vol, ijk, d1, p1)
+    both = weight == 3.0
+    assert both.sum() > 100
+    assert np.all(valid0[both] & valid1[both])
+    np.testing.assert_allclose(tsdf[both], (ref0[both] + 2 * ref1[both]) / 3, atol=1e-4)
+    # positive in front of the surface, negative behind
+    centres = ijk * vol.voxel_size
+    dist_to_sphere = np.linalg.norm(centres - SPHERE_C, axis=1) - SPHERE_R
+    near = (np.abs(dist_to_sphere) < 0.5 * vol.trunc) & (np.abs(centres[:, 2] - WALL_Z) > 2 * vol.trunc) & both
+    assert near.sum() > 20
+    assert np.corrcoef(tsdf[near], dist_to_sphere[near])[0, 1] > 0.8
+
+
+def test_uint16_depth_is_divided_by_depth_scale(frames):
+    d, _, p = frames[0]
+    a = new_volume(color=False)
+    a.integrate(d, K, p)
+    b = new_volume(color=False, depth_scale=1000.0)
+    b.integrate(np.round(d * 1000).astype(np.uint16), K, p)
+    ia, ta, _ = a.voxels()
+    ib, tb, _ = b.voxels()
+    common, xa, xb = np.intersect1d(ia @ [1 << 40, 1 << 20, 1], ib @ [1 << 40, 1 << 20, 1], return_indices=True)
+    assert common.size > 0.95 * ia.shape[0]
+    np.testing.assert_allclose(ta[xa], tb[xb], atol=0.02)
+
+
+def test_memory_follows_the_surface():
+    """A 12 m wide wall seen head-on at 2 cm: blocks scale with the wall's area, not the view volume."""
+    vol = TSDFVolume(voxel_size=0.02, block_size=8, max_depth=5.0)
+    k = np.array([[300.0, 0, 319.5], [0, 300.0, 239.5], [0, 0, 1]])
+    depth = np.full((480, 640), 3.0, np.float32)  # a wall 3 m ahead: 6.4 m x 4.8 m in view
+    vol.integrate(depth, k, np.eye(4))
+    face = (8 * 0.02) ** 2
+    area = (640 / 300 * 3.0) * (480 / 300 * 3.0)
+    assert vol.n_blocks <= 3 * area / face
+    assert vol.n_blocks >= area / face * 0.9
+    assert vol.memory_bytes() < 60e6
+
+
+# ----------------------------------------------------------------------------- mesh
+
+
+def test_mesh_lies_on_the_surface_and_avoids_unobserved_space(frames):
+    vol = fuse(frames, range(len(frames)))
+    mesh = vol.extract_mesh()
+    assert len(mesh.faces) > 500
+    v = mesh.vertices
+    d_sphere = np.abs(np.linalg.norm(v - SPHERE_C, axis=1) - SPHERE_R)
+    d_wall = np.abs(v[:, 2] - WALL_Z)
+    assert np.median(np.minimum(d_sphere, d_wall)) < 0.3 * vol.voxel_size
+    # every vertex sits on a grid edge whose two end voxels are observed
+    g = v / vol.voxel_size
+    lo, hi = np.floor(g + 1e-6), np.ceil(g - 1e-6)
+    assert vol.is_observed(lo * vol.voxel_size).all() and vol.is_observed(hi * vol.voxel_size).all()
+    # normals point to the free side: towards the cameras
+    on_sphere = d_sphere < vol.voxel_size
+    outward = (v[on_sphere] - SPHERE_C) / SPHERE_R
+    assert (np.einsum("ij,ij->i", mesh.vertex_normals[on_sphere], outward) > 0).mean() > 0.95
+    assert mesh.visual.vertex_colors.shape == (len(v), 4)
+    red = mesh.visual.vertex_colors[on_sphere, 0].astype(float)
+    assert np.median(red) > 150
+
+
+def test_mesh_of_an_empty_volume_is_empty():
+    mesh = new_volume().extract_mesh()
+    assert len(mesh.vertices) == 0 and len(mesh.faces) == 0
+
+
+# ----------------------------------------------------------------------------- state
+
+
+def test_copy_state_dict_save_and_load_round_trip(frames, tmp_path):
+    vol = fuse(frames, [0, 1])
+    twin = vol.copy()
+    d, c, p = frames[2]
+    twin.integrate(d, K, p, color=c)
+    assert twin.n_blocks != vol.n_blocks or not np.array_equal(twin.voxels()[2], vol.voxels()[2])
+    restored = new_volume()
+    restored.load_state_dict(vol.state_dict())
+    assert_same_volume(vol, restored)
+    path = tmp_path / "vol.npz"
+    vol.save(path)
+    loaded = TSDFVolume.load(path)
+    assert loaded.params() == vol.params()
+    assert_same_volume(vol, loaded)
+    # a restored volume keeps de-integrating exactly
+    for i in (1, 0):
+        d, c, p = frames[i]
+        loaded.deintegrate(d, K, p, color=c)
+    assert loaded.n_blocks == 0
+
+
+def test_bad_state_and_files_name_the_field(frames, tmp_path):
+    state = fuse(frames, [0]).state_dict()
+    broken = dict(state)
+    del broken["weight_sum"]
+    with pytest.raises(DataFormatError, match="weight_sum"):
+        new_volume().load_state_dict(broken)
+    broken = dict(state, tsdf_sum=state["tsdf_sum"][:, :3])
+    with pytest.raises(DataFormatError, match="tsdf_sum"):
+        new_volume().load_state_dict(broken)
+    bad = tmp_path / "not_a_volume.npz"
+    bad.write_text("hello")
+    with pytest.raises(DataFormatError, match="not_a_volume.npz"):
+        TSDFVolume.load(bad)
+
+
+def test_bad_inputs_say_what_was_expected(frames):
+    vol = new_volume()
+    d, c, p = frames[0]
+    with pytest.raises(ValueError, match="depth"):
+        vol.integrate(d[None], K, p)
+    with pytest.raises(ValueError, match="intrinsics"):
+        vol.integrate(d, np.eye(4), p)
+    bad = p.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="pose"):
+        vol.integrate(d, K, bad)
+    with pytest.raises(ValueError, match="pose"):
+        vol.integrate(d, K, p[:3])
+    with pytest.raises(ValueError, match="weight"):
+        vol.integrate(d, K, p, weight=-1.0)
+    with pytest.raises(ValueError, match="color"):
+        vol.integrate(d, K, p, color=c[:10])
+    with pytest.raises(ValueError, match="voxel_size"):
+        TSDFVolume(voxel_size=0.0)
+    with pytest.raises(ValueError, match="block_size"):
+        TSDFVolume(block_size=3.5)
+    assert vol.n_blocks == 0
