@@ -1,0 +1,43 @@
+# `livepose train method=<name> [overrides]`: train a learned method with the shared harness
+# (livepose/core/training, docs/training.md). The method's own training keys live in its
+# method config (method.train.*); the keys below are common to every learned method.
+defaults:
+  - _self_
+  - method: ???                 # method=deepvideomvs | atlas | neuralrecon
+  - override hydra/job_logging: livepose
+
+seed: 0
+out_dir: null                   # run folder (checkpoint.pt, final.pt, history.jsonl); null = the hydra run dir
+resume: true                    # continue from out_dir/checkpoint.pt when it exists
+export: null                    # also copy final.pt here (e.g. the plugin's weights/ folder)
+
+optim:                          # livepose.core.training.FitConfig
+  steps: 200
+  lr: 1.0e-4
+  weight_decay: 0.0
+  grad_clip: 5.0
+  log_every: 10
+  validate_every: 0             # 0 = validate once, at the end
+  checkpoint_every: 50
+  max_minutes: 0                # stop (after a checkpoint) when this much wall time is used; 0 = no limit
+  threads: 1                    # torch threads; the shared machines have 2 cores
+  progress: true
+
+data:
+  stride: 1                     # use every stride-th frame of each scene
+  max_frames: null              # at most this many frames per training scene
+  val_max_frames: 60            # at most this many frames per validation scene
+  train_scenes:                 # dataset config nodes, opened through the dataset registry
+    - {name: synthetic, seed: 11}
+    - {name: synthetic, seed: 12}
+    - {name: synthetic, seed: 13}
+    - {name: synthetic, seed: 14}
+  val_scenes:                   # held out: other seeds, and the real hololens sample
+    - {name: synthetic, seed: 101}
+    - {name: dvmvs, root: "${oc.env:LIVEPOSE_SHARED,../shared}/data/hololens-000", scene: hololens-000, depth_scale: 1000.0}
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d_%H-%M-%S}_${method.name}
+  job:
+    chdir: false

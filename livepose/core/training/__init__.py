@@ -1,0 +1,12 @@
+"""The shared training harness of livepose's learned methods (``livepose train``).
+
+- :func:`livepose.core.training.harness.fit`: the loop (seeded, resumable, progress,
+  validation hook, final weights file). See ``docs/training.md``.
+- :mod:`livepose.core.training.data`: training scenes from any registered dataset
+  (synthetic scenes, real RGB-D folders), cached and resized frames, held-out splits.
+- :mod:`livepose.core.training.metrics`: DeepVideoMVS's per-frame depth errors.
+"""
+
+from livepose.core.training.harness import FitConfig, FitResult, fit, load_final_weights, seed_everything
+
+__all__ = ["FitConfig", "FitResult", "fit", "load_final_weights", "seed_everything"]

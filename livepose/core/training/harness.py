@@ -1,0 +1,284 @@
+"""A small, generic training loop: seeded, resumable, with progress and validation.
+
+WHY a harness of our own: the three learned methods train on 2 CPU cores for minutes,
+so the loop must be cheap, exactly resumable after an interruption and identical from
+one method to the next. It knows nothing of any method: the caller passes the model,
+a batch source, a loss and (optionally) a validation function.
+
+Exact resumption rests on one rule for ``make_batches(split, rng)``: every random
+choice is drawn from ``rng`` and nothing else carries state from one batch to the
+next. The checkpoint stores the generator's state, so the batches after a resume are
+the batches the uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, Optional
+
+import numpy as np
+import torch
+
+from livepose.core.errors import ConfigError, DataFormatError
+
+__all__ = ["FitConfig", "FitResult", "fit", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+FINAL_NAME = "final.pt"
+HISTORY_NAME = "history.jsonl"
+
+
+@dataclass
+class FitConfig:
+    """Loop settings (the ``train`` config node's ``optim``/loop keys).
+
+    Attributes:
+        steps: optimiser steps in total (a resumed run continues up to this number).
+        lr, weight_decay, betas: Adam(W) settings.
+        grad_clip: max global gradient norm (0 = off).
+        seed: seeds numpy, torch and ``random``; the batch generator is ``default_rng(seed)``.
+        log_every: steps between loss lines in the history file.
+        validate_every: steps between validations (0 = only at the end).
+        checkpoint_every: steps between checkpoints (0 = only at the end).
+        max_minutes: stop early (after a checkpoint) when this wall time is used; 0 = no limit.
+        threads: torch intra-op threads (the shared CI machines have 2 cores).
+        progress: show a tqdm bar on stderr.
+    """
+
+    steps: int = 100
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = 0.0
+    seed: int = 0
+    log_every: int = 10
+    validate_every: int = 0
+    checkpoint_every: int = 50
+    max_minutes: float = 0.0
+    threads: int = 1
+    progress: bool = True
+
+    @classmethod
+    def from_mapping(cls, values: Optional[Mapping[str, Any]]) -> "FitConfig":
+        """From a config mapping; unknown keys and bad values are errors naming the key."""
+        values = dict(values or {})
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(f"train.optim: unknown key(s) {unknown}; expected some of {sorted(known)}")
+        out = cls()
+        for key, value in values.items():
+            default = getattr(out, key)
+            try:
+                if isinstance(default, bool):
+                    value = bool(value)
+                elif isinstance(default, tuple):
+                    value = tuple(float(v) for v in value)
+                else:
+                    value = type(default)(value)
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"train.optim.{key}: expected {type(default).__name__}, got {value!r}") from exc
+            setattr(out, key, value)
+        if out.steps < 0 or out.lr <= 0 or out.threads < 1:
+            raise ConfigError(f"train.optim: need steps >= 0, lr > 0, threads >= 1 (got {out.steps}, {out.lr}, {out.threads})")
+        return out
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns."""
+
+    steps: int
+    final_loss: float
+    metrics: dict[str, float] = field(default_factory=dict)
+    checkpoint: Optional[Path] = None
+    weights: Optional[Path] = None
+    seconds: float = 0.0
+    resumed_from: int = 0
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed torch, numpy's legacy global and ``random``; return a fresh numpy Generator."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+    random.seed(seed)
+    return np.random.default_rng(seed)
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "random": random.getstate()}
+
+
+def _set_rng_state(rng: np.random.Generator, state: Mapping[str, Any]) -> None:
+    rng.bit_generator.state = state["numpy"]
+    torch.set_rng_state(state["torch"])
+    rs = state["random"]
+    random.setstate((rs[0], tuple(rs[1]), rs[2]))
+
+
+def _save_atomic(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a harness checkpoint (model, optimizer, step, rng, history)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds
+        raise DataFormatError(f"{path}: not a readable training checkpoint ({exc})") from exc
+    for key in ("model", "optimizer", "step", "rng"):
+        if key not in ckpt:
+            raise DataFormatError(f"{path}: training checkpoint lacks {key!r}")
+    return ckpt
+
+
+def load_final_weights(path: Path) -> dict:
+    """Read a ``final.pt`` written by :func:`fit`: ``{"state_dict", "meta"}`` (weights_only safe)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError(f"{path}: weights file not found")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise DataFormatError(f"{path}: not a readable weights file ({exc})") from exc
+    if not isinstance(blob, dict) or "state_dict" not in blob:
+        raise DataFormatError(f"{path}: expected a dict with 'state_dict' (and 'meta'), got {type(blob).__name__}")
+    blob.setdefault("meta", {})
+    return blob
+
+
+def fit(
+    model: torch.nn.Module,
+    make_batches: Callable[[str, np.random.Generator], Iterable[Any]],
+    loss_fn: Callable[[torch.nn.Module, Any], Any],
+    cfg: FitConfig | Mapping[str, Any],
+    out_dir: Path | str,
+    validate: Optional[Callable[[torch.nn.Module], Mapping[str, float]]] = None,
+    parameters: Optional[Iterable[torch.nn.Parameter]] = None,
+    meta: Optional[Mapping[str, Any]] = None,
+    resume: bool = True,
+    final_state: Optional[Callable[[torch.nn.Module], Mapping[str, torch.Tensor]]] = None,
+) -> FitResult:
+    """Train ``model`` and write ``out_dir/{checkpoint.pt, final.pt, history.jsonl}``.
+
+    Args:
+        model: any ``nn.Module``; put in train mode for steps, eval mode for validation.
+        make_batches: ``make_batches("train", rng)`` returns an (endless) iterable of
+            batches; all randomness must come from ``rng`` (see the module docstring).
+        loss_fn: ``loss_fn(model, batch)`` returns a scalar tensor or
+            ``(tensor, {name: float})`` of extra figures to log.
+        cfg: :class:`FitConfig` or a mapping of its fields.
+        out_dir: run folder; an existing ``checkpoint.pt`` there is resumed when ``resume``.
+        validate: ``validate(model) -> {metric: value}``, run under ``torch.no_grad``.
+        parameters: what the optimiser updates (default all trainable parameters).
+        meta: plain values stored in ``final.pt`` beside the weights (config, figures).
+        final_state: what to store as the final ``state_dict`` (default ``model.state_dict()``).
+
+    Returns:
+        :class:`FitResult` with the last loss, the last validation metrics and the paths.
+    """
+    cfg = cfg if isinstance(cfg, FitConfig) else FitConfig.from_mapping(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    rng = seed_everything(cfg.seed)
+    params = [p for p in (parameters if parameters is not None else model.parameters()) if p.requires_grad]
+    if not params:
+        raise ConfigError("train: nothing to optimise (no trainable parameters)")
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    step = 0
+    history_path = out / HISTORY_NAME
+    ckpt_path = out / CHECKPOINT_NAME
+    resumed_from = 0
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step = resumed_from = int(ckpt["step"])
+        _set_rng_state(rng, ckpt["rng"])
+    elif history_path.exists():
+        history_path.unlink()
+
+    def checkpoint() -> None:
+        _save_atomic(
+            {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "rng": _rng_state(rng)},
+            ckpt_path,
+        )
+
+    def log(record: dict) -> None:
+        with history_path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+    def run_validation() -> dict[str, float]:
+        if validate is None:
+            return {}
+        was_training = model.training
+        model.eval()
+        with torch.no_grad():
+            metrics = {k: float(v) for k, v in dict(validate(model)).items()}
+        model.train(was_training)
+        log({"step": step, "validation": metrics})
+        return metrics
+
+    start = time.monotonic()
+    batches: Iterator[Any] = iter(make_batches("train", rng))
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc=f"train {out.name}", leave=False, dynamic_ncols=True)
+    last_loss = math.nan
+    metrics: dict[str, float] = {}
+    window: list[float] = []
+    model.train()
+    stopped_early = False
+    try:
+        while step < cfg.steps:
+            batch = next(batches)
+            result = loss_fn(model, batch)
+            loss, extra = (result if isinstance(result, tuple) else (result, {}))
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"train: loss became {float(loss)} at step {step + 1}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            optimizer.step()
+            step += 1
+            last_loss = float(loss.detach())
+            window.append(last_loss)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{last_loss:.4f}")
+            if step % max(cfg.log_every, 1) == 0 or step == cfg.steps:
+                log({"step": step, "loss": float(np.mean(window)), "seconds": round(time.monotonic() - start, 2),
+                     **{k: float(v) for k, v in extra.items()}})
+                window = []
+            if cfg.validate_every and step % cfg.validate_every == 0 and step < cfg.steps:
+                metrics = run_validation()
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+                checkpoint()
+            if cfg.max_minutes and (time.monotonic() - start) > cfg.max_minutes * 60.0:
+                stopped_early = True
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    checkpoint()
+    metrics = run_validation()
+    final_path = out / FINAL_NAME
+    state = dict(final_state(model) if final_state is not None else model.state_dict())
+    _save_atomic(
+        {"state_dict": state, "meta": {**dict(meta or {}), "steps": step, "final_loss": last_loss, "metrics": metrics,
+                                       "stopped_early": stopped_early}},
+        final_path,
+    )
+    return FitResult(step, last_loss, metrics, ckpt_path, final_path, time.monotonic() - start, resumed_from)

@@ -1,0 +1,160 @@
+"""The shared training harness, the depth metrics and ``livepose train``."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from livepose.core.errors import ConfigError, DataFormatError, UnknownNameError
+from livepose.core.training import FitConfig, fit, load_final_weights
+from livepose.core.training.metrics import depth_errors, mean_depth_errors
+
+TRUE_W = torch.tensor([[2.0, -1.0, 0.5]])
+
+
+def _batches(split, rng):
+    while True:
+        x = torch.as_tensor(rng.normal(size=(8, 3)), dtype=torch.float32)
+        yield x, x @ TRUE_W.T
+
+
+def _loss(model, batch):
+    x, y = batch
+    loss = torch.mean((model(x) - y) ** 2)
+    return loss, {"mse": float(loss.detach())}
+
+
+def _cfg(**kw):
+    base = dict(steps=40, lr=0.05, log_every=5, checkpoint_every=10, progress=False, seed=3)
+    base.update(kw)
+    return base
+
+
+def test_fit_learns_validates_and_writes_files(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1, bias=False)
+    calls = []
+
+    def validate(m):
+        calls.append(m.training)
+        return {"weight_error": float((m.weight - TRUE_W).abs().max())}
+
+    res = fit(model, _batches, _loss, _cfg(steps=150, validate_every=50), tmp_path, validate=validate, meta={"what": "test"})
+    assert res.steps == 150 and res.final_loss < 1e-2
+    assert res.metrics["weight_error"] < 0.05
+    assert calls == [False, False, False]  # steps 50, 100, and the end, in eval mode
+    blob = load_final_weights(tmp_path / "final.pt")
+    assert blob["meta"]["what"] == "test" and blob["meta"]["steps"] == 150
+    assert torch.allclose(blob["state_dict"]["weight"], model.weight)
+    lines = [json.loads(s) for s in (tmp_path / "history.jsonl").read_text().splitlines()]
+    assert any("loss" in r and "mse" in r for r in lines) and any("validation" in r for r in lines)
+
+
+def test_fit_resume_is_exact(tmp_path):
+    torch.manual_seed(0)
+    straight = torch.nn.Linear(3, 1, bias=False)
+    init = {k: v.clone() for k, v in straight.state_dict().items()}
+    fit(straight, _batches, _loss, _cfg(steps=20), tmp_path / "a")
+
+    part = torch.nn.Linear(3, 1, bias=False)
+    part.load_state_dict(init)
+    first = fit(part, _batches, _loss, _cfg(steps=10), tmp_path / "b")
+    assert first.steps == 10
+    again = torch.nn.Linear(3, 1, bias=False)  # a fresh process would start from other weights
+    torch.nn.init.constant_(again.weight, 7.0)
+    second = fit(again, _batches, _loss, _cfg(steps=20), tmp_path / "b")
+    assert second.resumed_from == 10 and second.steps == 20
+    assert torch.equal(again.weight, straight.weight)
+
+
+def test_fit_rejects_bad_config_and_checkpoint(tmp_path):
+    with pytest.raises(ConfigError, match="unknown key"):
+        FitConfig.from_mapping({"stepz": 3})
+    with pytest.raises(ConfigError, match="train.optim.lr"):
+        FitConfig.from_mapping({"lr": "fast"})
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataFormatError, match="checkpoint.pt"):
+        fit(torch.nn.Linear(3, 1), _batches, _loss, _cfg(steps=2), tmp_path)
+    with pytest.raises(DataFormatError, match="not found"):
+        load_final_weights(tmp_path / "missing.pt")
+
+
+def test_fit_stops_on_nan_loss(tmp_path):
+    def bad_loss(model, batch):
+        return model(batch[0]).sum() * float("nan")
+
+    with pytest.raises(FloatingPointError, match="step 1"):
+        fit(torch.nn.Linear(3, 1), _batches, bad_loss, _cfg(steps=3), tmp_path)
+
+
+def test_depth_errors_by_hand():
+    gt = np.array([[1.0, 2.0], [0.0, 4.0]])
+    pred = np.array([[1.5, 2.0], [3.0, 2.0]])
+    e = depth_errors(pred, gt)  # valid: 1, 2, 4 (0 is invalid, < 0.5 m)
+    assert e["valid_pixels"] == 3
+    assert e["abs_error"] == pytest.approx((0.5 + 0 + 2) / 3)
+    assert e["abs_rel"] == pytest.approx((0.5 + 0 + 0.5) / 3)
+    assert e["rmse"] == pytest.approx(np.sqrt((0.25 + 0 + 4) / 3))
+    assert e["abs_inv"] == pytest.approx((abs(1 - 1 / 1.5) + 0 + abs(0.25 - 0.5)) / 3)
+    assert e["delta_125"] == pytest.approx(1 / 3)  # only the exact pixel; 1.5 and 2x fail
+    assert e["delta_125_2"] == pytest.approx(2 / 3)
+    empty = depth_errors(pred, np.zeros_like(gt))
+    assert empty["valid_pixels"] == 0 and np.isnan(empty["rmse"])
+    mean = mean_depth_errors([e, empty])
+    assert mean["frames"] == 1 and mean["rmse"] == pytest.approx(e["rmse"])
+    with pytest.raises(ValueError, match="shape"):
+        depth_errors(pred, gt[:1])
+
+
+# ----------------------------------------------------------------------------- livepose train
+
+
+def _fake_plugin(tmp_path, trainable: bool):
+    from livepose import hookimpl
+    from livepose.core.interfaces import MethodSpec
+
+    (tmp_path / "method").mkdir(exist_ok=True)
+    (tmp_path / "method" / "toy.yaml").write_text("name: toy\nscale: 2\n")
+    seen = {}
+
+    def train(cfg):
+        seen["cfg"] = cfg
+        return {"steps": int(cfg.optim.steps), "scale": int(cfg.method.scale)}
+
+    mod = types.ModuleType("toy_plugin")
+    mod.register_methods = hookimpl(lambda: [MethodSpec("toy", "toy", build=lambda c: None, train=train if trainable else None)])
+    mod.register_config_dirs = hookimpl(lambda: [str(tmp_path)])
+    return mod, seen
+
+
+def test_train_command_runs_spec_train(tmp_path, capsys, monkeypatch):
+    from livepose.core.commands import train as train_cmd
+    from livepose.core.plugins import register_plugin
+
+    mod, seen = _fake_plugin(tmp_path, trainable=True)
+    register_plugin(mod, name="toy_plugin")
+    monkeypatch.chdir(tmp_path)
+    rc = train_cmd.main(["method=toy", "optim.steps=7", "method.scale=5", f"hydra.run.dir={tmp_path / 'run'}"])
+    assert rc == 0
+    assert seen["cfg"].optim.steps == 7 and seen["cfg"].data.stride == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out == {"steps": 7, "scale": 5}
+
+
+def test_train_command_errors_name_the_problem(tmp_path):
+    from livepose.core.commands import train as train_cmd
+    from livepose.core.plugins import register_plugin
+
+    with pytest.raises(ConfigError, match="method=<name>"):
+        train_cmd.main([])
+    with pytest.raises(UnknownNameError, match="unknown method 'nope'"):
+        train_cmd.main(["method=nope"])
+    mod, _ = _fake_plugin(tmp_path, trainable=False)
+    register_plugin(mod, name="toy_plugin")
+    with pytest.raises(ConfigError, match="'toy' cannot be trained"):
+        train_cmd.main(["method=toy"])
