@@ -8,8 +8,8 @@ defaults:
   - strategy: deintegrate       # strategy=no_updates | reintegrate | from_scratch
   - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...
   - eval: default               # eval.trim=false eval.voxel_size=0.04 ...
-  - override hydra/job_logging: livepose
-  - optional local: default     # git-ignored machine settings (configs/local/default.yaml)
+  - optional local: default     # git-ignored machine settings (configs/local/default.yaml); missing is fine
+  - override hydra/job_logging: livepose   # hydra overrides must close the list
 
 seed: 0
 max_frames: null                # stop after this many frames (quick looks); null = whole sequence
