@@ -19,11 +19,18 @@ def _open_dvmvs(cfg: Any) -> Dataset:
     return open_dvmvs(cfg)
 
 
+def _open_synthetic(cfg: Any) -> Dataset:
+    from livepose.core.datasets.synthetic import open_synthetic
+
+    return open_synthetic(cfg)
+
+
 def dataset_specs() -> list:
     """The core datasets' :class:`~livepose.core.specs.DatasetSpec` list."""
     from livepose.core.specs import DatasetSpec
 
     return [
+        DatasetSpec("synthetic", "procedural textured rooms rendered with Open3D raycasting: exact depth, poses, mesh", _open_synthetic),
         DatasetSpec("dvmvs", "DeepVideoMVS scene folder: K.txt, poses.txt, images/*.png, depth/*.png (mm)", _open_dvmvs),
     ]
 
