@@ -1,0 +1,21 @@
+# The online evaluation (docs/evaluation.md): at every checkpoint, the live ground truth
+# (paper Eq. 1: GT depth of the frames up to t fused with their CURRENT poses), trimming,
+# and the NeuralRecon mesh metrics.
+enabled: true          # false: no evaluation (metrics.json then has no acc..fscore)
+# live ground truth: TSDF fusion of the GT depth (the paper's 4 cm)
+voxel_size: 0.04       # metres
+trunc_voxels: 3        # truncation distance in voxels (12 cm)
+max_depth: 3.0         # metres; deeper GT depth is ignored
+# Frames used by the live GT and by trimming: 0, stride, 2*stride, ... <= t.
+# 4 keeps the evaluation at or below the reconstruction time of the rgbd method on the
+# hololens sample (docs/performance.md, "Evaluation"); 1 uses every frame.
+stride: 4
+# trimming: render the predicted mesh into those cameras and re-fuse the depths, so
+# geometry no camera saw is not scored
+trim: true
+trim_scale: 0.25       # render resolution relative to the frames (0.25 of 540x360 = 135x90)
+# metrics
+threshold: 0.05        # metres: precision / recall distance
+downsample: 0.02       # metres: voxel downsampling of both vertex sets (0 = none)
+workers: -1            # KD-tree query threads (-1 = all cores)
+depth_cache_mb: 512    # GT depths kept in memory for re-integration

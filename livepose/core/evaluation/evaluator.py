@@ -1,0 +1,216 @@
+"""The per-checkpoint evaluator that ``livepose run`` drives (docs/evaluation.md).
+
+At each checkpoint t (a time step at which a bundle was integrated), it brings the live
+ground truth to GT_t (paper Eq. 1, incrementally), trims the predicted mesh to what the
+cameras up to t saw, and scores it with the NeuralRecon metrics. Everything it does is
+timed apart from the reconstruction, so a run can report ``eval_s`` next to ``recon_s``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Optional
+
+import numpy as np
+
+from livepose.core.errors import ConfigError
+from livepose.core.evaluation.live_gt import LiveGroundTruth, selected_frames
+from livepose.core.evaluation.metrics import METRIC_KEYS, mesh_metrics
+from livepose.core.evaluation.trim import MeshTrimmer
+
+__all__ = ["EvalConfig", "eval_config", "OnlineEvaluator"]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The ``eval`` config node (livepose/configs/eval/default.yaml documents each field)."""
+
+    enabled: bool = True
+    voxel_size: float = 0.04
+    trunc_voxels: float = 3.0
+    max_depth: float = 3.0
+    stride: int = 4
+    trim: bool = True
+    trim_scale: float = 0.25
+    threshold: float = 0.05
+    downsample: float = 0.02
+    workers: int = -1
+    depth_cache_mb: float = 512.0
+
+
+def eval_config(cfg: Any = None) -> EvalConfig:
+    """An :class:`EvalConfig` from a DictConfig / dict (unknown keys rejected, each field checked).
+
+    Raises ``ConfigError`` naming ``eval.<field>`` and what was expected.
+    """
+    if cfg is None:
+        return EvalConfig()
+    if isinstance(cfg, EvalConfig):
+        return cfg
+    from livepose.core.config import to_plain
+
+    raw = dict(to_plain(cfg))
+    known = set(EvalConfig.__dataclass_fields__)
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ConfigError(f"eval: unknown field(s) {unknown}; known fields: {sorted(known)}")
+    out = {}
+    for name, f in EvalConfig.__dataclass_fields__.items():
+        if name not in raw or raw[name] is None:
+            continue
+        value = raw[name]
+        try:
+            if f.type in ("bool", bool):
+                if not isinstance(value, bool):
+                    raise TypeError
+                out[name] = value
+            elif f.type in ("int", int):
+                if isinstance(value, bool) or int(value) != value:
+                    raise TypeError
+                out[name] = int(value)
+            else:
+                out[name] = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"eval.{name}: expected {f.type}, got {value!r}") from None
+    c = EvalConfig(**out)
+    positive = ("voxel_size", "trunc_voxels", "max_depth", "threshold", "stride")
+    for name in positive:
+        if getattr(c, name) <= 0:
+            raise ConfigError(f"eval.{name}: expected a positive value, got {getattr(c, name)!r}")
+    if c.downsample < 0:
+        raise ConfigError(f"eval.downsample: expected >= 0 metres (0 = no downsampling), got {c.downsample!r}")
+    if not 0 < c.trim_scale <= 1:
+        raise ConfigError(f"eval.trim_scale: expected 0 < trim_scale <= 1, got {c.trim_scale!r}")
+    return c
+
+
+class OnlineEvaluator:
+    """Scores the online reconstruction at every checkpoint against the live ground truth.
+
+    Args:
+        cfg_eval: the ``eval`` config node (or a dict / :class:`EvalConfig`; None = defaults).
+        dataset: a livepose ``Dataset`` with depth (``dataset.frame(i).depth``, intrinsics).
+
+    Attributes:
+        rows: one dict per checkpoint (see :meth:`checkpoint`).
+        elapsed_s: total wall time spent in :meth:`checkpoint` (the evaluation's cost).
+    """
+
+    def __init__(self, cfg_eval: Any, dataset: Any) -> None:
+        self.cfg = eval_config(cfg_eval)
+        self.dataset = dataset
+        self.rows: list[dict[str, Any]] = []
+        self.elapsed_s = 0.0
+        self.live_gt: Optional[LiveGroundTruth] = None
+        self.trimmer: Optional[MeshTrimmer] = None
+        self._sizes: dict[int, tuple[int, int]] = {}
+        if self.cfg.enabled:
+            c = self.cfg
+            self.live_gt = LiveGroundTruth(dataset, c.voxel_size, c.trunc_voxels, c.max_depth, c.stride, c.depth_cache_mb)
+            if c.trim:
+                self.trimmer = MeshTrimmer(c.voxel_size, c.trunc_voxels, c.max_depth, scale=c.trim_scale)
+
+    @property
+    def enabled(self) -> bool:
+        return self.cfg.enabled
+
+    def frames_at(self, t: int) -> np.ndarray:
+        """Indices of the frames the live GT and the trimming use at time t."""
+        return selected_frames(t, self.cfg.stride, len(self.dataset))
+
+    def _check_poses(self, t: int, poses: Any) -> np.ndarray:
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.ndim != 3 or arr.shape[1:] != (4, 4) or arr.shape[0] < t + 1:
+            raise ValueError(f"evaluation at t={t}: expected (t+1, 4, 4) = ({t + 1}, 4, 4) current camera-to-world poses, got shape {tuple(arr.shape)}")
+        if not 0 <= t < len(self.dataset):
+            raise ValueError(f"evaluation: time step t={t} is outside the dataset's frames 0..{len(self.dataset) - 1}")
+        return arr[: t + 1]
+
+    def checkpoint(self, t: int, pred_mesh: Any, poses: Any) -> Optional[dict[str, Any]]:
+        """Score ``pred_mesh`` (trimesh, world coordinates) at time step ``t``.
+
+        Args:
+            t: the time step (frame index) of the checkpoint.
+            pred_mesh: the method's current mesh.
+            poses: (t+1, 4, 4) current camera-to-world estimates (metres, OpenCV axes) of
+                frames 0..t at time t; non-finite rows are lost frames and are skipped.
+        Returns:
+            ``{t, acc, comp, chamfer, prec, recall, fscore, n_pred_points, n_gt_points,
+            eval_ms, gt_ms, trim_ms, metrics_ms, n_views}`` (also appended to
+            :attr:`rows`), or None when ``eval.enabled`` is false.
+        """
+        if not self.enabled:
+            return None
+        start = time.perf_counter()
+        t = int(t)
+        poses = self._check_poses(t, poses)
+        self.live_gt.update(t, poses)
+        gt = self.live_gt.mesh()
+        t_gt = time.perf_counter()
+        views = sorted(self.live_gt.integrated)  # selected frames up to t with a valid pose
+        scored = pred_mesh
+        if self.trimmer is not None:
+            Ks, Ps, hws = [], [], []
+            for i in views:
+                depth, K = self.live_gt.depth_and_intrinsics(i)
+                Ks.append(K)
+                Ps.append(poses[i])
+                hws.append(depth.shape[:2])
+            scored = self.trimmer.trim(pred_mesh, self.trimmer.cameras(Ks, Ps, hws))
+        t_trim = time.perf_counter()
+        m = mesh_metrics(scored, gt, self.cfg.threshold, self.cfg.downsample, workers=self.cfg.workers, with_counts=True)
+        end = time.perf_counter()
+        self.elapsed_s += end - start
+        row: dict[str, Any] = {"t": t, **{k: m[k] for k in METRIC_KEYS}}
+        row.update(
+            n_pred_points=m["n_pred_points"],
+            n_gt_points=m["n_gt_points"],
+            eval_ms=1000 * (end - start),
+            gt_ms=1000 * (t_gt - start),
+            trim_ms=1000 * (t_trim - t_gt),
+            metrics_ms=1000 * (end - t_trim),
+            n_views=len(views),
+        )
+        self.rows.append(row)
+        return row
+
+    def summary(self) -> dict[str, Any]:
+        """Means over checkpoints of acc..fscore (None when there was no checkpoint),
+        plus ``n_checkpoints`` and ``eval_s``."""
+        out: dict[str, Any] = {}
+        for k in METRIC_KEYS:
+            out[k] = float(np.mean([r[k] for r in self.rows])) if self.rows else None
+        out["n_checkpoints"] = len(self.rows)
+        out["eval_s"] = float(self.elapsed_s)
+        return out
+
+    def gt_mesh(self):  # -> trimesh.Trimesh
+        """The live ground-truth mesh of the latest checkpoint (empty before the first)."""
+        import trimesh
+
+        if self.live_gt is None or self.live_gt.t is None:
+            return trimesh.Trimesh()
+        return self.live_gt.mesh()
+
+    def state_dict(self) -> dict[str, Any]:
+        """What resuming needs: rows, elapsed time, and the live GT (its TSDF volume and
+        the pose each fused frame was fused with, so de-integration still works)."""
+        return {
+            "config": asdict(self.cfg),
+            "rows": [dict(r) for r in self.rows],
+            "elapsed_s": float(self.elapsed_s),
+            "live_gt": None if self.live_gt is None else self.live_gt.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        saved = state.get("config")
+        if saved is not None:
+            now = asdict(self.cfg)
+            diff = {k: (saved.get(k), now[k]) for k in ("voxel_size", "trunc_voxels", "max_depth", "stride", "trim", "trim_scale") if saved.get(k) != now[k]}
+            if diff:
+                raise ConfigError(f"eval: the resumed state was evaluated with other settings (saved, now): {diff}")
+        self.rows = [dict(r) for r in state["rows"]]
+        self.elapsed_s = float(state["elapsed_s"])
+        if self.live_gt is not None and state.get("live_gt") is not None:
+            self.live_gt.load_state_dict(state["live_gt"])

@@ -1,0 +1,167 @@
+"""Live ground truth (the paper's Eq. 1): GT_t = Fusion({D^{t_i}}, {P_t^{t_i}}), t_i <= t.
+
+The ground truth at time t fuses the ground-truth depth of every frame up to t, each
+placed with its *current* pose estimate at t (not the final or the true pose), since the
+reconstruction can only be asked to agree with the poses the SLAM system has issued so
+far. It is kept incrementally with the core TSDF engine: between checkpoints only frames
+whose pose changed are de-integrated (with the pose they were fused with) and
+re-integrated, and new frames are integrated; TSDF de-integration is the exact inverse
+of integration, so this equals fusing from scratch (tests/test_live_gt.py).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Optional
+
+import numpy as np
+
+from livepose.core.tsdf import TSDFVolume
+
+__all__ = ["LiveGroundTruth", "selected_frames"]
+
+
+def selected_frames(t: int, stride: int, n_frames: Optional[int] = None) -> np.ndarray:
+    """Indices of the frames the evaluation uses at time t: 0, stride, 2 stride, ... <= t."""
+    last = t if n_frames is None else min(t, n_frames - 1)
+    return np.arange(0, last + 1, stride, dtype=np.int64)
+
+
+class LiveGroundTruth:
+    """The live GT volume of one scene, updated at each checkpoint.
+
+    Args:
+        dataset: a livepose ``Dataset``; ``dataset.frame(i).depth`` (H, W) float32 metres
+            (0 = invalid) and ``.intrinsics`` (3, 3) are read lazily and cached.
+        voxel_size, trunc_voxels, max_depth: the TSDF parameters (4 cm, 3 voxels, 3 m).
+        stride: use every ``stride``-th frame (0, stride, 2 stride ...).
+        depth_cache_mb: the GT depths kept in memory to avoid re-reading files on
+            re-integration; beyond it frames are read again (results are the same).
+    """
+
+    def __init__(
+        self,
+        dataset: Any,
+        voxel_size: float = 0.04,
+        trunc_voxels: float = 3.0,
+        max_depth: float = 3.0,
+        stride: int = 1,
+        depth_cache_mb: float = 512.0,
+    ) -> None:
+        if not getattr(dataset, "has_depth", True):
+            raise ValueError(f"live ground truth needs depth, but dataset {getattr(dataset, 'name', dataset)!r} has none")
+        self.dataset = dataset
+        self.voxel_size = float(voxel_size)
+        self.trunc_voxels = float(trunc_voxels)
+        self.max_depth = float(max_depth)
+        self.stride = int(stride)
+        self.volume = self._new_volume()
+        #: frame index -> the (4, 4) camera-to-world pose it is fused with now
+        self.integrated: dict[int, np.ndarray] = {}
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache_bytes = 0
+        self._cache_limit = int(depth_cache_mb * 2**20)
+        self._mesh = None
+        self.t: Optional[int] = None
+        #: what the last :meth:`update` did: counts and wall time
+        self.last_update: dict[str, float] = {}
+
+    def _new_volume(self) -> TSDFVolume:
+        return TSDFVolume(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, max_depth=self.max_depth, color=False)
+
+    # ------------------------------------------------------------------ frames
+
+    def depth_and_intrinsics(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) float32 GT depth in metres and its (3, 3) intrinsics for frame ``index``."""
+        hit = self._cache.get(index)
+        if hit is not None:
+            return hit
+        frame = self.dataset.frame(int(index))
+        if frame.depth is None:
+            raise ValueError(f"live ground truth: frame {index} ({frame.name or 'unnamed'}) of {getattr(self.dataset, 'scene', '')!r} has no depth")
+        item = (np.asarray(frame.depth, dtype=np.float32), np.asarray(frame.intrinsics, dtype=np.float64))
+        size = item[0].nbytes
+        if self._cache_bytes + size <= self._cache_limit:
+            self._cache[index] = item
+            self._cache_bytes += size
+        return item
+
+    def target_poses(self, t: int, poses: np.ndarray) -> dict[int, np.ndarray]:
+        """frame -> current pose for the selected frames up to t whose pose is valid."""
+        out = {}
+        for i in selected_frames(t, self.stride, len(self.dataset)):
+            if i < len(poses):
+                p = np.asarray(poses[i], dtype=np.float64)
+                if np.all(np.isfinite(p)):
+                    out[int(i)] = p
+        return out
+
+    # ------------------------------------------------------------------ update
+
+    def update(self, t: int, poses: np.ndarray) -> dict[str, float]:
+        """Bring the volume to GT_t.
+
+        Args:
+            t: the time step (frame index) of the checkpoint.
+            poses: (>= t+1, 4, 4) current camera-to-world estimates (metres, OpenCV axes)
+                of frames 0..t at time t; non-finite = lost (left out of the fusion).
+        Returns:
+            counts of new / moved / lost frames and the wall time in ms.
+        """
+        start = time.perf_counter()
+        target = self.target_poses(t, poses)
+        moved, lost, new = [], [], []
+        for i, old in self.integrated.items():
+            cur = target.get(i)
+            if cur is None:
+                lost.append(i)
+            elif not np.array_equal(cur, old):
+                moved.append(i)
+        new = [i for i in target if i not in self.integrated]
+        for i in sorted(lost + moved):
+            depth, K = self.depth_and_intrinsics(i)
+            self.volume.deintegrate(depth, K, self.integrated.pop(i))
+        for i in sorted(moved + new):
+            depth, K = self.depth_and_intrinsics(i)
+            pose = target[i].copy()
+            self.volume.integrate(depth, K, pose)
+            self.integrated[i] = pose
+        if moved or lost or new:
+            self._mesh = None
+        self.t = int(t)
+        self.last_update = {
+            "n_new": len(new),
+            "n_moved": len(moved),
+            "n_lost": len(lost),
+            "n_fused": len(self.integrated),
+            "ms": 1000.0 * (time.perf_counter() - start),
+        }
+        return self.last_update
+
+    def rebuild(self, t: int, poses: np.ndarray) -> None:
+        """Fuse GT_t from scratch (frames in index order); the reference for the tests."""
+        self.volume = self._new_volume()
+        self.integrated = {}
+        self._mesh = None
+        self.update(t, poses)
+
+    def mesh(self):  # -> trimesh.Trimesh
+        """Marching-cubes mesh of the current volume (cached until the volume changes)."""
+        if self._mesh is None:
+            self._mesh = self.volume.extract_mesh()
+        return self._mesh
+
+    # ------------------------------------------------------------------ resume
+
+    def state_dict(self) -> dict[str, Any]:
+        """The volume, and the pose each fused frame was fused with (for de-integration)."""
+        idx = np.array(sorted(self.integrated), dtype=np.int64)
+        poses = np.stack([self.integrated[i] for i in idx]) if len(idx) else np.zeros((0, 4, 4))
+        return {"volume": self.volume.state_dict(), "frames": idx, "poses": poses, "t": -1 if self.t is None else self.t}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.volume = self._new_volume()
+        self.volume.load_state_dict(state["volume"])
+        self.integrated = {int(i): np.asarray(p, dtype=np.float64) for i, p in zip(state["frames"], state["poses"])}
+        self.t = None if int(state["t"]) < 0 else int(state["t"])
+        self._mesh = None

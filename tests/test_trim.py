@@ -1,0 +1,97 @@
+"""Trimming: geometry outside every camera frustum (or hidden from every camera) is not scored."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from eval_scene import K, SceneDataset, render, room_mesh, trajectory
+from livepose.core.evaluation.live_gt import LiveGroundTruth
+from livepose.core.evaluation.metrics import mesh_metrics
+from livepose.core.evaluation.trim import MeshTrimmer, camera_rays, render_depths, scaled_camera
+
+
+def _box(centre, size=0.5):
+    b = trimesh.creation.box(extents=(size, size, size))
+    b.apply_translation(centre)
+    return b
+
+
+def _dense(mesh, edge=0.05):
+    """Subdivided so that its vertices sample its surface (the metrics score vertices)."""
+    return trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge))
+
+
+def _cameras(trimmer, poses, hw=(48, 64)):
+    return trimmer.cameras([K] * len(poses), poses, [hw] * len(poses))
+
+
+def test_rendered_depth_is_z_depth():
+    # a wall 2 m in front of the camera: every pixel reads 2.0 (z-depth, not ray length)
+    wall = trimesh.Trimesh(vertices=[[-5, -5, 2], [5, -5, 2], [5, 5, 2], [-5, 5, 2]], faces=[[0, 1, 2], [0, 2, 3]])
+    depth = render(wall, np.eye(4))
+    assert depth.shape == (48, 64) and np.allclose(depth, 2.0, atol=1e-5)
+    rays = camera_rays(K, np.eye(4), (48, 64))
+    assert rays.shape == (48 * 64, 6) and np.allclose(rays[:, 5], 1.0)
+    assert render_depths(trimesh.Trimesh(), [(K, np.eye(4), (4, 5))])[0].shape == (4, 5)  # empty mesh: no hit
+
+
+def test_scaled_camera_keeps_pixel_centres_aligned():
+    Ks, hw = scaled_camera(K, (48, 64), 0.5)
+    assert hw == (24, 32)
+    assert Ks[0, 0] == pytest.approx(25.0) and Ks[0, 2] == pytest.approx((31.5 + 0.5) * 0.5 - 0.5)
+
+
+def test_geometry_outside_every_frustum_is_not_scored():
+    ds = SceneDataset(12)
+    poses = ds.gt_poses
+    gt = LiveGroundTruth(ds, stride=1)
+    gt.update(11, poses)
+    room = _dense(room_mesh())
+    # every camera stands at z=-0.5 looking towards +z (yaw within +-0.6 rad, 65 deg FOV):
+    # a box at z=-1.6 is behind all of them
+    behind = _dense(_box((0.0, 0.3, -1.6)))
+    for P in poses:
+        cam = (np.linalg.inv(P) @ np.append(behind.centroid, 1.0))[:3]
+        assert cam[2] < 0  # behind the camera
+    pred = trimesh.util.concatenate([room, behind])
+    trimmer = MeshTrimmer(scale=1.0)
+    trimmed = trimmer.trim(pred, _cameras(trimmer, poses))
+    assert len(trimmed.faces) > 1000
+    near_box = np.all(np.abs(trimmed.vertices - behind.centroid) < 0.35, axis=1)
+    assert not near_box.any()
+    raw = mesh_metrics(pred, gt.mesh())
+    cut = mesh_metrics(trimmed, gt.mesh())
+    # untrimmed, the box and the walls no camera saw count as wrong
+    assert raw["prec"] < 0.5 and cut["prec"] > 0.99 and cut["fscore"] > 0.99
+    # the room without the box trims to exactly the same surface: the box added nothing
+    alone = mesh_metrics(trimmer.trim(room, _cameras(trimmer, poses)), trimmed, downsample=0)
+    assert alone["chamfer"] < 1e-6
+
+
+def test_hidden_geometry_behind_a_wall_is_not_scored_and_reduced_resolution_agrees():
+    ds = SceneDataset(12)
+    poses = ds.gt_poses
+    outside = _box((0.0, 0.0, 2.6))  # beyond the far wall at z=2, in the frustums but occluded
+    pred = trimesh.util.concatenate([room_mesh(), outside])
+    full = MeshTrimmer(scale=1.0)
+    quarter = MeshTrimmer(scale=0.5)
+    a = full.trim(pred, _cameras(full, poses))
+    b = quarter.trim(pred, _cameras(quarter, poses))
+    for trimmed in (a, b):
+        assert not (trimmed.vertices[:, 2] > 2.1).any()
+    m = mesh_metrics(b, a)
+    assert m["fscore"] > 0.95  # half resolution loses next to nothing at 4 cm voxels
+    assert set(quarter.last_timing) == {"render_ms", "fuse_ms", "mesh_ms", "total_ms"}
+
+
+def test_an_empty_prediction_trims_to_empty():
+    trimmer = MeshTrimmer()
+    out = trimmer.trim(trimesh.Trimesh(), _cameras(trimmer, trajectory(3)))
+    assert len(out.vertices) == 0
+
+
+def test_bad_scale_is_rejected():
+    with pytest.raises(ValueError, match="scale"):
+        MeshTrimmer(scale=0)
