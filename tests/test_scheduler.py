@@ -243,7 +243,7 @@ def test_bad_inputs_have_clear_errors():
         s.add_frame(make_frame(1), np.eye(4))
     with pytest.raises(ValueError, match="frame 4"):
         s.update_poses({4: np.zeros(3)})
-    with pytest.raises(TypeError, match="Frame"):
+    with pytest.raises(TypeError, match="Frame or LazyFrame"):
         s.add_frame("frame", np.eye(4))
     with pytest.raises(ConfigError, match=r"filter: unknown setting\(s\) \['bundel_size'\]"):
         FilterConfig.from_cfg({"bundel_size": 3})
@@ -263,3 +263,27 @@ def test_current_poses_and_lost_marks():
     cur = s.current_poses()
     assert cur.shape == (2, 4, 4) and np.isfinite(cur[0]).all() and not np.isfinite(cur[1]).any()
     assert isinstance(s.reconstruction, CountGrid) and len(s.mesh().faces) == 0
+
+
+def test_lazy_frames_are_loaded_only_for_keyframes():
+    loaded = []
+
+    def loader(i):
+        def load():
+            loaded.append(i)
+            return make_frame(i)
+
+        return load
+
+    from livepose.core.scheduler import LazyFrame
+
+    s = _session(bundle_size=2)
+    for t in range(7):
+        s.add_frame(LazyFrame(t, loader(t)), pose_at(0.04 * t))
+        s.step()
+    assert loaded == [0, 3, 6] == s.keyframes
+    assert s.reconstruction.calls == [("+", 0, (0, 3))]
+    bad = LazyFrame(9, lambda: make_frame(8))
+    s.add_frame(bad, pose_at(5.0))
+    with pytest.raises(ValueError, match="LazyFrame 9"):
+        s.step()

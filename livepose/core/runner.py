@@ -1,6 +1,7 @@
 """``livepose run``'s work: replay a dataset and its pose stream through an OnlineSession.
 
 The replay is a thin loop over the live session API: at time step t the frame t arrives
+(as a :class:`LazyFrame`: only keyframes are read or rendered)
 with its own online estimate, the estimates the SLAM system issued at t for earlier
 frames become pose updates, the session steps, and when a bundle was integrated (a
 *checkpoint*) the evaluator scores the current mesh. Everything is written to the run
@@ -24,7 +25,7 @@ import numpy as np
 from livepose.core import plugins
 from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError, DataFormatError
-from livepose.core.scheduler import Event, OnlineSession, make_strategy
+from livepose.core.scheduler import Event, LazyFrame, OnlineSession, make_strategy
 
 __all__ = ["run_online", "CHECKPOINT_FILE", "METRIC_KEYS"]
 
@@ -176,7 +177,7 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     with events_path.open("a") as events_fh:
         for t in progress:
             issued = dict(estimates.get(t, {}))
-            session.add_frame(dataset[t], issued.pop(t, None))
+            session.add_frame(LazyFrame(t, lambda t=t: dataset[t]), issued.pop(t, None))
             session.update_poses(issued)
             step_events = session.step()
             for e in step_events:

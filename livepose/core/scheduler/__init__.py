@@ -6,7 +6,7 @@
 
 from livepose.core.scheduler.events import Event
 from livepose.core.scheduler.filter import FilterConfig
-from livepose.core.scheduler.session import BundleRecord, OnlineSession
+from livepose.core.scheduler.session import BundleRecord, LazyFrame, OnlineSession
 from livepose.core.scheduler.strategies import PlannedUpdate, Strategy, StrategyContext, make_strategy, strategy_specs
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "FilterConfig",
     "OnlineSession",
     "BundleRecord",
+    "LazyFrame",
     "PlannedUpdate",
     "Strategy",
     "StrategyContext",

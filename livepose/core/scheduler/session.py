@@ -24,7 +24,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Union
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from livepose.core.scheduler.events import Event
 from livepose.core.scheduler.filter import FilterConfig, rotation_angle, centre_distance, view_distance
 from livepose.core.scheduler.strategies import PlannedUpdate, Strategy, make_strategy
 
-__all__ = ["OnlineSession", "BundleRecord"]
+__all__ = ["OnlineSession", "BundleRecord", "LazyFrame"]
 
 _FORMAT = "livepose-session-1"
 
@@ -66,6 +66,24 @@ class BundleRecord:
         for contribution in self.contributions:
             out.update(contribution)
         return out
+
+
+class LazyFrame:
+    """A frame that is read only if it becomes a keyframe (most frames are not).
+
+    ``LazyFrame(index, load)``: ``load()`` returns the :class:`Frame` ``index``; a dataset
+    replay passes ``lambda: dataset[t]`` so non-keyframes are never decoded or rendered.
+    """
+
+    def __init__(self, index: int, load: Callable[[], Frame]) -> None:
+        self.index = int(index)
+        self._load = load
+
+    def load(self) -> Frame:
+        frame = self._load()
+        if not isinstance(frame, Frame) or frame.index != self.index:
+            raise ValueError(f"LazyFrame {self.index}: the loader returned {frame!r:.80}, not Frame {self.index}")
+        return frame
 
 
 def _as_pose(pose: Any, what: str) -> np.ndarray:
@@ -112,7 +130,7 @@ class OnlineSession:
         self.t = -1
         self._poses: dict[int, np.ndarray] = {}
         self._last_added = -1
-        self._pending: list[Frame] = []
+        self._pending: list[Union[Frame, LazyFrame]] = []
         self._frames: dict[int, Frame] = {}
         self._keyframes: list[int] = []
         self._keyframe_pose_at_selection: Optional[np.ndarray] = None
@@ -123,14 +141,15 @@ class OnlineSession:
 
     # ------------------------------------------------------------------ inputs
 
-    def add_frame(self, frame: Frame, pose: Any) -> None:
+    def add_frame(self, frame: Union[Frame, LazyFrame], pose: Any) -> None:
         """Queue a new frame with its online estimate (4x4 camera-to-world; None/non-finite = lost).
 
         Frames must arrive in capture order (strictly increasing ``frame.index``). The
-        keyframe decision is taken at the next :meth:`step`, on the then current estimate.
+        keyframe decision is taken at the next :meth:`step`, on the then current estimate;
+        only keyframes are kept (a :class:`LazyFrame` is loaded only then).
         """
-        if not isinstance(frame, Frame):
-            raise TypeError(f"add_frame: expected a livepose Frame, got {type(frame).__name__}")
+        if not isinstance(frame, (Frame, LazyFrame)):
+            raise TypeError(f"add_frame: expected a livepose Frame or LazyFrame, got {type(frame).__name__}")
         if frame.index <= self._last_added:
             raise ValueError(
                 f"add_frame: frames must arrive in capture order; got frame {frame.index} after frame {self._last_added}"
@@ -209,7 +228,7 @@ class OnlineSession:
         pose = self._poses.get(index)
         return pose if pose is not None and pose_is_valid(pose) else None
 
-    def _consider_keyframe(self, frame: Frame) -> None:
+    def _consider_keyframe(self, frame: Union[Frame, LazyFrame]) -> None:
         """Keyframe when the camera moved >= keyframe_translation_m or turned >= keyframe_rotation_deg.
 
         Compared with the previous keyframe's current estimate (its pose at selection when
@@ -228,7 +247,7 @@ class OnlineSession:
                 return
         self._keyframes.append(int(frame.index))
         self._keyframe_pose_at_selection = pose.copy()
-        self._frames[int(frame.index)] = frame
+        self._frames[int(frame.index)] = frame.load() if isinstance(frame, LazyFrame) else frame
         self._unbundled.append(int(frame.index))
 
     def _bundle(self, bundle_id: int, poses: Mapping[int, np.ndarray]) -> Bundle:
@@ -382,7 +401,7 @@ class OnlineSession:
             "t": self.t,
             "poses": {int(k): v.copy() for k, v in self._poses.items()},
             "last_added": self._last_added,
-            "pending": list(self._pending),
+            "pending": [f.load() if isinstance(f, LazyFrame) else f for f in self._pending],
             "frames": dict(self._frames),
             "keyframes": list(self._keyframes),
             "keyframe_pose_at_selection": self._keyframe_pose_at_selection,
