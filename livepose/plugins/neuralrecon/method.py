@@ -1,0 +1,148 @@
+"""NeuralRecon as a livepose method: scene state, G+ integrator, learned G- de-integrator.
+
+F+ (integrate) runs the fragment pass with the fusion GRU G+; F- (deintegrate) runs it on
+the stale bundle, back-projected with the poses it was integrated with, through the
+de-integration GRU G-. Both rewrite the same :class:`~.model.SceneState`. Poses are 4x4
+camera-to-world matrices in metres with OpenCV camera axes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+import torch
+
+from livepose.core.errors import ConfigError, DataFormatError
+from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
+from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
+
+__all__ = ["NeuralReconScene", "NeuralReconIntegrator", "NeuralReconDeintegrator", "build", "load_model",
+           "DEFAULT_WEIGHTS"]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_small.pt"
+
+
+class NeuralReconScene(Reconstruction):
+    """R_t: the per-level sparse GRU hidden states and the global TSDF map."""
+
+    def __init__(self, model: NeuralRecon) -> None:
+        self.model = model
+        self.state: SceneState = model.new_state()
+
+    def extract_mesh(self):
+        return extract_mesh(self.state, self.model.cfg.voxel_size)
+
+    def state_dict(self) -> dict[str, Any]:
+        s = self.state
+        return {"hidden_coords": [c.clone() for c in s.hidden_coords], "hidden_feats": [f.clone() for f in s.hidden_feats],
+                "tsdf_coords": s.tsdf_coords.clone(), "tsdf_values": s.tsdf_values.clone()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        n = len(self.model.channels)
+        for key in ("hidden_coords", "hidden_feats", "tsdf_coords", "tsdf_values"):
+            if key not in state:
+                raise DataFormatError(f"neuralrecon scene state: missing {key!r}")
+        if len(state["hidden_coords"]) != n or len(state["hidden_feats"]) != n:
+            raise DataFormatError(f"neuralrecon scene state: expected {n} levels of hidden state")
+        self.state = SceneState([torch.as_tensor(c).long() for c in state["hidden_coords"]],
+                                [torch.as_tensor(f).float() for f in state["hidden_feats"]],
+                                torch.as_tensor(state["tsdf_coords"]).long(), torch.as_tensor(state["tsdf_values"]).float())
+
+    def memory_bytes(self) -> int:
+        return self.state.memory_bytes()
+
+
+def _check_scene(reconstruction: Reconstruction) -> NeuralReconScene:
+    if not isinstance(reconstruction, NeuralReconScene):
+        raise TypeError(f"neuralrecon needs its own NeuralReconScene, got {type(reconstruction).__name__}")
+    return reconstruction
+
+
+class _FragmentRunner:
+    mode = "integrate"
+
+    def __init__(self, model: NeuralRecon) -> None:
+        self.model = model
+
+    def _run(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        scene = _check_scene(reconstruction)
+        if len(bundle) == 0:
+            return
+        images, ks = self.model.prepare_views([f.image for f in bundle.frames], [f.intrinsics for f in bundle.frames])
+        self.model.eval()
+        with torch.no_grad():
+            self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode)
+
+
+class NeuralReconIntegrator(_FragmentRunner, Integrator):
+    """F+ = G+(R, BackProj(E(B))) with the bundle's current poses."""
+
+    mode = "integrate"
+
+    def integrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        self._run(reconstruction, bundle)
+
+
+class NeuralReconDeintegrator(_FragmentRunner, Deintegrator):
+    """F- = G-(R, BackProj(E(B_stale))): learned removal of a bundle, with its stale poses."""
+
+    mode = "deintegrate"
+
+    def deintegrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        self._run(reconstruction, bundle)
+
+
+def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, Any]] = None) -> NeuralRecon:
+    """A NeuralRecon in eval mode from a livepose weights file (``final.pt`` of the training).
+
+    The file's ``meta.model`` config gives the architecture; ``overrides`` (the method's
+    ``model`` node) may change inference settings such as ``n_vox`` or ``thresholds``.
+    ``weights=None`` builds untrained weights (tests only).
+    """
+    overrides = dict(overrides or {})
+    if weights is None:
+        return NeuralRecon(NeuralReconConfig.from_mapping(overrides)).eval()
+    path = Path(weights)
+    if not path.is_file():
+        raise DataFormatError(f"{path}: neuralrecon weights not found (method.weights)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise DataFormatError(f"{path}: cannot be read as a torch file: {exc}") from exc
+    if not isinstance(blob, Mapping) or "state_dict" not in blob:
+        raise DataFormatError(f"{path}: expected {{'state_dict', 'meta'}} (a livepose training final.pt)")
+    model_cfg = dict(blob.get("meta", {}).get("model", {}))
+    model_cfg.update(overrides)
+    model = NeuralRecon(NeuralReconConfig.from_mapping(model_cfg))
+    try:
+        model.load_state_dict(blob["state_dict"])
+    except RuntimeError as exc:
+        raise DataFormatError(f"{path}: weights do not fit the configured network: {exc}") from exc
+    return model.eval()
+
+
+def build(cfg: Mapping[str, Any]) -> MethodParts:
+    """MethodParts from the composed ``method`` node (``livepose/configs/method/neuralrecon.yaml``)."""
+    from livepose.core.config import to_plain
+
+    node = to_plain(cfg) or {}
+    weights = node.get("weights", "default")
+    if weights in ("default", "", None) and node.get("untrained") is not True:
+        weights = DEFAULT_WEIGHTS
+    elif node.get("untrained") is True:
+        weights = None
+    if node.get("threads"):
+        torch.set_num_threads(int(node["threads"]))
+    model_over = node.get("model") or {}
+    if not isinstance(model_over, Mapping):
+        raise ConfigError(f"method.model: expected a mapping of network settings, got {model_over!r}")
+    model = load_model(weights, model_over)
+    return MethodParts(
+        new_reconstruction=lambda: NeuralReconScene(model),
+        integrator=NeuralReconIntegrator(model),
+        deintegrator=NeuralReconDeintegrator(model),
+        info={"integration": "non-linear (features)", "weights": str(weights) if weights else "untrained",
+              "model": model.cfg.to_dict()},
+    )

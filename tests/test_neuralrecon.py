@@ -1,0 +1,215 @@
+"""NeuralRecon plugin: network shapes, fragment geometry, G+/G- on the shared scene state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from livepose.core.errors import ConfigError
+from livepose.core.interfaces import Bundle, Frame
+from livepose.plugins.neuralrecon.backbone import MnasMulti, normalise_image
+from livepose.plugins.neuralrecon.geometry import back_project, fuse_tsdf_at, place_fragment_volume, view_frustum_corners
+from livepose.plugins.neuralrecon.method import NeuralReconScene, build
+from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, level_loss
+from livepose.plugins.neuralrecon.sparse_net import SPVCNN, ConvGRU, devoxelize
+from livepose.core.nn.sparse import SparseTensor
+
+SMALL = dict(image_width=64, image_height=64, n_vox=16, voxel_size=0.1, width=0.25, alpha=0.5)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The machines are shared: one torch thread keeps these tests fast and fair."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+K64 = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+
+
+def _poses(n: int = 4, z: float = 0.0) -> np.ndarray:
+    p = np.repeat(np.eye(4)[None], n, 0)
+    p[:, 0, 3] = np.linspace(0, 0.3, n)
+    p[:, 2, 3] = z
+    return p
+
+
+def _images(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def test_backbone_gives_24_40_80_channels_at_strides_4_8_16():
+    net = MnasMulti(1.0).eval()
+    with torch.no_grad():
+        out = net(normalise_image(torch.zeros(1, 64, 96, 3, dtype=torch.uint8)))
+    assert [tuple(o.shape[1:]) for o in out] == [(24, 16, 24), (40, 8, 12), (80, 4, 6)]
+    assert net.out_channels == [24, 40, 80]
+
+
+@pytest.mark.parametrize("level,c_in,c_out", [(0, 81, 96), (1, 139, 48), (2, 75, 24)])
+def test_spvcnn_channels_match_the_original(level, c_in, c_out):
+    net = SPVCNN(c_in, level, 1.0).eval()
+    coords = torch.unique(torch.randint(0, 6, (60, 3)), dim=0)
+    with torch.no_grad():
+        out = net(SparseTensor(coords, torch.randn(coords.shape[0], c_in)))
+    assert out.shape == (coords.shape[0], c_out)
+
+
+def test_devoxelize_interpolates_and_renormalises():
+    coarse = SparseTensor(torch.tensor([[0, 0, 0], [4, 0, 0]]), torch.tensor([[0.0], [4.0]]), stride=4)
+    pts = torch.tensor([[0, 0, 0], [2, 0, 0], [3, 0, 0], [2, 2, 2]])
+    val = devoxelize(coarse, pts)[:, 0]
+    # along x the missing y/z corners are renormalised away: linear in x
+    torch.testing.assert_close(val, torch.tensor([0.0, 2.0, 3.0, 2.0]))
+
+
+def test_gru_keeps_hidden_state_when_update_gate_closed():
+    gru = ConvGRU(3, 2)
+    with torch.no_grad():
+        gru.convz.net.weight.zero_()
+        gru.convz.point_transforms[0].weight.zero_()
+        gru.convz.point_transforms[0].bias.fill_(-50.0)  # z = sigmoid(-50) ~ 0
+    h = SparseTensor(torch.tensor([[0, 0, 0], [1, 0, 0]]), torch.randn(2, 3))
+    out = gru(h, torch.randn(2, 2))
+    torch.testing.assert_close(out, h.feats, atol=1e-6, rtol=0)
+
+
+def test_fragment_volume_is_placed_like_the_original():
+    poses = _poses(3)
+    o = place_fragment_volume(K64, poses, (64, 64), 96, 0.04, max_depth=3.0, z_placement="floor", floor_z=-0.2)
+    assert o[2] == -8  # floor(-0.2 / 0.04 / 8) * 8
+    assert ((o[:2] + 48) % 8 == 0).all() and o.dtype == np.int64
+    # the frustums' centre in x, y lies within 4 voxels (half the rounding step) of the volume's centre
+    pts = np.concatenate([view_frustum_corners(K64, p, (64, 64), 3.0) for p in poses])
+    mid = (pts.min(0) + pts.max(0)) / 2 / 0.04
+    assert (np.abs(o[:2] + 48 - mid[:2]) <= 4).all()
+    c = place_fragment_volume(K64, poses, (64, 64), 96, 0.04, 3.0, "centre")
+    assert abs((c[2] + 48) * 0.04 - 1.5) <= 0.17  # frustum spans z 0..3 m
+    with pytest.raises(ValueError, match="z_placement"):
+        place_fragment_volume(K64, poses, (64, 64), 96, 0.04, 3.0, "up")
+
+
+def test_back_project_means_views_and_normalises_depth():
+    feats = torch.zeros(2, 1, 8, 8)
+    feats[0, 0] = 1.0
+    feats[1, 0] = 3.0
+    k = torch.tensor([[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]])
+    proj = torch.cat([k, torch.zeros(3, 1)], 1)[None].repeat(2, 1, 1)  # identity poses
+    pts = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 2.0], [0.0, 0.0, -1.0]])
+    vol, count = back_project(pts, feats, proj)
+    assert count.tolist() == [2, 2, 0]
+    torch.testing.assert_close(vol[:, 0], torch.tensor([2.0, 2.0, 0.0]))
+    # depths 1 and 2 -> mean 1.5, deviations -0.5, 0.5, L2 norm 0.707
+    torch.testing.assert_close(vol[:, 1], torch.tensor([-0.5, 0.5, 0.0]) / (0.5 ** 0.5 + 1e-5))
+
+
+def test_live_gt_fusion_of_a_wall():
+    depth = np.full((8, 8), 2.0, dtype=np.float32)
+    k = np.array([[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]])
+    pts = np.array([[0, 0, 1.0], [0, 0, 1.95], [0, 0, 2.05], [0, 0, 2.5], [5.0, 0, 1.0]])
+    t = fuse_tsdf_at(pts, [depth], [k], np.eye(4)[None], trunc=0.1)
+    np.testing.assert_allclose(t, [1.0, 0.5, -0.5, 1.0, 1.0], atol=1e-5)  # behind truncation / outside: unobserved
+
+
+def test_loss_penalises_occupancy_even_without_positives():
+    tsdf = torch.zeros(4, requires_grad=True)
+    occ = torch.full((4,), 3.0, requires_grad=True)
+    occ_l, tsdf_l = level_loss(tsdf, occ, torch.ones(4), 1.5)
+    assert float(occ_l.detach()) > 2.9 and float(tsdf_l.detach()) == 0.0
+    occ_l, tsdf_l = level_loss(tsdf, occ, torch.tensor([0.5, 1.0, 1.0, 1.0]), 1.5)
+    assert float(tsdf_l.detach()) == pytest.approx(float(np.log(1.5)), rel=1e-5)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="n_vox"):
+        NeuralReconConfig(n_vox=20)
+    with pytest.raises(ConfigError, match="image_width"):
+        NeuralReconConfig(image_width=100)
+    with pytest.raises(ConfigError, match="unknown field"):
+        NeuralReconConfig.from_mapping({"nvox": 8})
+
+
+def test_fragment_pass_replaces_state_inside_the_volume_only():
+    torch.manual_seed(0)
+    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
+    # bias the occupancy heads so that every level refines
+    with torch.no_grad():
+        for head in model.neucon_net.occ_preds:
+            head.bias.fill_(5.0)
+        for head in model.neucon_net.tsdf_preds:
+            head.weight.zero_()
+            head.bias.fill_(0.3)
+    scene = NeuralReconScene(model)
+    far = torch.tensor([[1000, 1000, 1000]])
+    scene.state.hidden_coords[0] = far.clone()
+    scene.state.hidden_feats[0] = torch.ones(1, model.channels[0])
+    images, ks = model.prepare_views(_images(4), [K64] * 4)
+    with torch.no_grad():
+        res = model.process_fragment(scene.state, images, ks, _poses(4))
+    assert [lv["n_sites"] for lv in res.levels] == [4 ** 3, 8 ** 3, 16 ** 3]
+    for i, c in enumerate(model.channels):
+        assert scene.state.hidden_feats[i].shape[1] == c
+    # the far voxel is outside the FBV: kept as it was
+    assert torch.equal(scene.state.hidden_coords[0][0], far[0])
+    assert torch.equal(scene.state.hidden_feats[0][0], torch.ones(model.channels[0]))
+    assert scene.state.tsdf_coords.shape[0] == 16 ** 3
+    torch.testing.assert_close(scene.state.tsdf_values, torch.full((16 ** 3,), 0.3))
+    # the fragment's own voxels are world indices inside its volume
+    rel = scene.state.tsdf_coords - torch.from_numpy(res.origin)
+    assert bool(((rel >= 0) & (rel < 16)).all())
+
+
+def test_deintegration_runs_g_minus_and_shares_the_scene_state():
+    torch.manual_seed(1)
+    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
+    calls = {"plus": 0, "minus": 0}
+    for net in model.neucon_net.gru_fusion.fusion_nets:
+        net.register_forward_hook(lambda *a: calls.__setitem__("plus", calls["plus"] + 1))
+    for net in model.neucon_net.gru_fusion.defusion_nets:
+        net.register_forward_hook(lambda *a: calls.__setitem__("minus", calls["minus"] + 1))
+    with torch.no_grad():
+        for head in model.neucon_net.occ_preds:
+            head.bias.fill_(5.0)  # every level refines, so every level's GRU runs
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL})
+    parts.integrator.model = parts.deintegrator.model = model
+    assert parts.info["integration"] == "non-linear (features)"
+    scene = NeuralReconScene(model)
+    frames = [Frame(i, img, K64) for i, img in enumerate(_images(4))]
+    bundle = Bundle(0, frames, _poses(4))
+    parts.integrator.integrate(scene, bundle)
+    assert calls == {"plus": 3, "minus": 0}
+    before = scene.state_dict()
+    n_before = [c.shape[0] for c in before["hidden_coords"]]
+    parts.deintegrator.deintegrate(scene, bundle)
+    assert calls == {"plus": 3, "minus": 3}
+    # G- rewrote the same hidden state (no second volume): same level count, changed values
+    assert len(scene.state.hidden_feats) == 3
+    assert scene.state.hidden_coords[0].shape[0] == n_before[0]
+    assert not torch.allclose(scene.state.hidden_feats[0], before["hidden_feats"][0])
+    # state round trip
+    other = NeuralReconScene(model)
+    other.load_state_dict(scene.state_dict())
+    assert torch.equal(other.state.tsdf_coords, scene.state.tsdf_coords)
+    assert other.memory_bytes() == scene.memory_bytes() > 0
+    mesh = scene.extract_mesh()
+    assert mesh.vertices.shape[1] == 3
+
+
+def test_training_loss_backpropagates_into_g_minus():
+    torch.manual_seed(2)
+    model = NeuralRecon(NeuralReconConfig(**SMALL)).train()
+    images, ks = model.prepare_views(_images(3), [K64] * 3)
+    state = model.new_state()
+    with torch.no_grad():
+        model.process_fragment(state, images, ks, _poses(3))
+    res = model.process_fragment(state, images, ks, _poses(3), mode="deintegrate",
+                                 gt=lambda level, pts: np.ones(len(pts), dtype=np.float32))
+    res.loss.backward()
+    g_minus = model.neucon_net.gru_fusion.defusion_nets[0].convz.net.weight.grad
+    g_plus = model.neucon_net.gru_fusion.fusion_nets[0].convz.net.weight.grad
+    assert g_minus is not None and float(g_minus.abs().sum()) > 0
+    assert g_plus is None
