@@ -118,3 +118,16 @@ def test_a_dataset_without_depth_is_rejected():
 
     with pytest.raises(ValueError, match="needs depth"):
         LiveGroundTruth(NoDepth(3))
+
+
+def test_state_dict_is_compact_and_restores_the_mesh_without_another_update():
+    import pickle
+
+    ds = SceneDataset(12)
+    live = LiveGroundTruth(ds, stride=1)
+    live.update(11, current_poses(ds.gt_poses, 11))
+    state = live.state_dict()
+    assert len(pickle.dumps(state)) < 20_000  # (frame, pose) pairs, not the volume
+    back = LiveGroundTruth(ds, stride=1)
+    back.load_state_dict(state)
+    _assert_same_mesh(back.mesh(), live.mesh())

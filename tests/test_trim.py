@@ -95,3 +95,35 @@ def test_an_empty_prediction_trims_to_empty():
 def test_bad_scale_is_rejected():
     with pytest.raises(ValueError, match="scale"):
         MeshTrimmer(scale=0)
+
+
+def test_incremental_trim_equals_trimming_from_scratch_at_every_step():
+    poses = trajectory(8)
+    room = room_mesh()
+    box = _box((0.8, 0.9, 1.0), 0.6)
+    inc, ref = MeshTrimmer(scale=0.5), MeshTrimmer(scale=0.5)
+    steps = [
+        (room, range(0, 4), {}),  # first views
+        (trimesh.util.concatenate([room, box]), range(0, 6), {}),  # the mesh grows, two new views
+        (trimesh.util.concatenate([room, box]), range(0, 6), {}),  # nothing changed: nothing re-fused
+        (trimesh.util.concatenate([room, _box((0.5, 0.9, 1.2), 0.6)]), range(0, 8), {2: 0.05}),  # box moved, a pose corrected
+        (room, [0, 1, 3, 4, 5, 6, 7], {}),  # a view lost, the box gone
+    ]
+    for n, (mesh, keys, shifts) in enumerate(steps):
+        P = poses.copy()
+        for k, dx in shifts.items():
+            P[k, 0, 3] += dx
+        keys = list(keys)
+        cams = _cameras(inc, P[keys])
+        got = inc.update(mesh, dict(zip(keys, cams)))
+        want = ref.trim(mesh, cams)
+        assert np.array_equal(got.faces, want.faces) and np.allclose(got.vertices, want.vertices, atol=1e-6)
+        if n == 2:
+            assert inc.last_timing["n_refused"] == 0
+        if n == 4:
+            assert inc.last_timing["n_refused"] >= 1
+    a = inc._volume.voxels()
+    fresh = MeshTrimmer(scale=0.5)
+    fresh.update(room, dict(zip([0, 1, 3, 4, 5, 6, 7], _cameras(fresh, poses[[0, 1, 3, 4, 5, 6, 7]]))))
+    b = fresh._volume.voxels()
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))  # exactly the same volume

@@ -151,13 +151,12 @@ class OnlineEvaluator:
         views = sorted(self.live_gt.integrated)  # selected frames up to t with a valid pose
         scored = pred_mesh
         if self.trimmer is not None:
-            Ks, Ps, hws = [], [], []
+            scaled = {}
             for i in views:
                 depth, K = self.live_gt.depth_and_intrinsics(i)
-                Ks.append(K)
-                Ps.append(poses[i])
-                hws.append(depth.shape[:2])
-            scored = self.trimmer.trim(pred_mesh, self.trimmer.cameras(Ks, Ps, hws))
+                (cam,) = self.trimmer.cameras([K], [poses[i]], [depth.shape[:2]])
+                scaled[i] = cam
+            scored = self.trimmer.update(pred_mesh, scaled)
         t_trim = time.perf_counter()
         m = mesh_metrics(scored, gt, self.cfg.threshold, self.cfg.downsample, workers=self.cfg.workers, with_counts=True)
         end = time.perf_counter()
@@ -194,8 +193,9 @@ class OnlineEvaluator:
         return self.live_gt.mesh()
 
     def state_dict(self) -> dict[str, Any]:
-        """What resuming needs: rows, elapsed time, and the live GT (its TSDF volume and
-        the pose each fused frame was fused with, so de-integration still works)."""
+        """What resuming needs, compact: rows, elapsed time, and the live GT's (frame, pose)
+        pairs (a few KB; the volumes are re-fused from them, identically, see
+        :meth:`LiveGroundTruth.state_dict`)."""
         return {
             "config": asdict(self.cfg),
             "rows": [dict(r) for r in self.rows],
@@ -214,3 +214,5 @@ class OnlineEvaluator:
         self.elapsed_s = float(state["elapsed_s"])
         if self.live_gt is not None and state.get("live_gt") is not None:
             self.live_gt.load_state_dict(state["live_gt"])
+        if self.trimmer is not None:
+            self.trimmer.reset()  # a pure function of the mesh and cameras: rebuilt at the next checkpoint

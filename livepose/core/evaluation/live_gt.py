@@ -63,6 +63,7 @@ class LiveGroundTruth:
         self._cache_limit = int(depth_cache_mb * 2**20)
         self._mesh = None
         self.t: Optional[int] = None
+        self._restore: Optional[dict[int, np.ndarray]] = None
         #: what the last :meth:`update` did: counts and wall time
         self.last_update: dict[str, float] = {}
 
@@ -109,6 +110,7 @@ class LiveGroundTruth:
             counts of new / moved / lost frames and the wall time in ms.
         """
         start = time.perf_counter()
+        self._ensure_restored()
         target = self.target_poses(t, poses)
         moved, lost, new = [], [], []
         for i, old in self.integrated.items():
@@ -142,11 +144,13 @@ class LiveGroundTruth:
         """Fuse GT_t from scratch (frames in index order); the reference for the tests."""
         self.volume = self._new_volume()
         self.integrated = {}
+        self._restore = None
         self._mesh = None
         self.update(t, poses)
 
     def mesh(self):  # -> trimesh.Trimesh
         """Marching-cubes mesh of the current volume (cached until the volume changes)."""
+        self._ensure_restored()
         if self._mesh is None:
             self._mesh = self.volume.extract_mesh()
         return self._mesh
@@ -154,14 +158,31 @@ class LiveGroundTruth:
     # ------------------------------------------------------------------ resume
 
     def state_dict(self) -> dict[str, Any]:
-        """The volume, and the pose each fused frame was fused with (for de-integration)."""
+        """Compact: the frames fused now and the pose each was fused with, not the volume.
+
+        The core TSDF sums integers, so the volume is a pure function of this set of
+        (frame, pose) pairs, whatever the order of the integrations and de-integrations
+        that led to it; :meth:`load_state_dict` re-fuses it (lazily, at the next use) and
+        gets the identical volume (tests/test_live_gt.py checks it).
+        """
         idx = np.array(sorted(self.integrated), dtype=np.int64)
-        poses = np.stack([self.integrated[i] for i in idx]) if len(idx) else np.zeros((0, 4, 4))
-        return {"volume": self.volume.state_dict(), "frames": idx, "poses": poses, "t": -1 if self.t is None else self.t}
+        poses = np.stack([self.integrated[int(i)] for i in idx]) if len(idx) else np.zeros((0, 4, 4))
+        return {"frames": idx, "poses": poses, "t": -1 if self.t is None else self.t}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        frames, poses = np.asarray(state["frames"], dtype=np.int64), np.asarray(state["poses"], dtype=np.float64)
+        if poses.shape != (len(frames), 4, 4):
+            raise ValueError(f"live ground truth state: expected ({len(frames)}, 4, 4) poses for {len(frames)} frames, got {poses.shape}")
         self.volume = self._new_volume()
-        self.volume.load_state_dict(state["volume"])
-        self.integrated = {int(i): np.asarray(p, dtype=np.float64) for i, p in zip(state["frames"], state["poses"])}
+        self.integrated = {}
+        self._restore = {int(i): p for i, p in zip(frames, poses)}
         self.t = None if int(state["t"]) < 0 else int(state["t"])
         self._mesh = None
+
+    def _ensure_restored(self) -> None:
+        """Re-fuse the frames of a loaded state (see :meth:`state_dict`)."""
+        restore, self._restore = self._restore, None
+        for i in sorted(restore or {}):
+            depth, K = self.depth_and_intrinsics(i)
+            self.volume.integrate(depth, K, restore[i])
+            self.integrated[i] = restore[i]

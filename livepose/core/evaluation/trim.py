@@ -7,7 +7,9 @@ mesh of that volume is what gets scored. Surfaces that no camera looked at (a le
 method's hole filling behind walls, geometry outside every frustum) vanish, and the
 predicted surface goes through the same fusion as the ground truth.
 
-Speed: the rays of all cameras are cast in one batch, at a reduced resolution
+Speed: between checkpoints only the views whose render changed are re-fused
+(:meth:`MeshTrimmer.update`, exact because the core TSDF sums integers); the rays of
+all cameras are cast in batches, at a reduced resolution
 (``scale``, default 1/4): at 3 m a pixel of a 540 px wide image downscaled 4x covers
 about 2.4 cm, still finer than the 4 cm voxels that are fused, so the trimmed mesh
 barely changes (docs/evaluation.md has the measurement).
@@ -16,7 +18,7 @@ barely changes (docs/evaluation.md has the measurement).
 from __future__ import annotations
 
 import time
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -26,6 +28,8 @@ __all__ = ["Camera", "scaled_camera", "camera_rays", "iter_depths", "render_dept
 
 #: (intrinsics (3, 3), camera-to-world pose (4, 4), (height, width)) of one view
 Camera = tuple[np.ndarray, np.ndarray, tuple[int, int]]
+#: (intrinsics (3, 3), camera-to-world pose (4, 4), rendered depth (H, W)) of a fused view
+Camera_depth = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def scaled_camera(K: np.ndarray, hw: tuple[int, int], scale: float) -> tuple[np.ndarray, tuple[int, int]]:
@@ -114,6 +118,13 @@ class MeshTrimmer:
         self.scale = float(scale)
         self.batch_rays = int(batch_rays)
         self.last_timing: dict[str, float] = {}
+        self._volume: Optional[TSDFVolume] = None
+        #: view key -> (K, pose, rendered depth) currently fused in the incremental volume
+        self._fused: dict[int, Camera_depth] = {}
+        self._mesh = None
+
+    def _new_volume(self) -> TSDFVolume:
+        return TSDFVolume(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, max_depth=self.max_depth, color=False)
 
     def cameras(self, intrinsics: Sequence[np.ndarray], poses: Sequence[np.ndarray], sizes: Sequence[tuple[int, int]]) -> list[Camera]:
         """The render cameras at this trimmer's scale."""
@@ -126,7 +137,7 @@ class MeshTrimmer:
     def trim(self, mesh: Any, cameras: Sequence[Camera]):  # -> trimesh.Trimesh
         """The part of ``mesh`` the ``cameras`` (already scaled, see :meth:`cameras`) see, re-fused."""
         t0 = time.perf_counter()
-        vol = TSDFVolume(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, max_depth=self.max_depth, color=False)
+        vol = self._new_volume()
         render_s = fuse_s = 0.0
         depths = iter_depths(mesh, cameras, self.batch_rays)
         for K, P, _ in cameras:
@@ -146,3 +157,60 @@ class MeshTrimmer:
             "total_ms": 1000 * (time.perf_counter() - t0),
         }
         return out
+
+    def update(self, mesh: Any, views: dict[int, Camera]):  # -> trimesh.Trimesh
+        """Incremental :meth:`trim`: the same mesh, re-fusing only the views whose render changed.
+
+        Every view in ``views`` (key: frame index; cameras already scaled) is rendered
+        again, which is cheap; only a view whose render, intrinsics or pose differ from
+        what is fused is de-integrated (old depth, old pose) and re-integrated, and views
+        that left ``views`` are de-integrated. The core TSDF sums integers, so the
+        volume equals :meth:`trim`'s from-scratch fusion exactly (tests/test_trim.py);
+        for the same reason nothing of it needs saving for a resume (:meth:`reset`).
+        """
+        t0 = time.perf_counter()
+        if self._volume is None:
+            self._volume = self._new_volume()
+        vol, fused = self._volume, self._fused
+        keys = sorted(views)
+        cams = [views[k] for k in keys]
+        render_s = fuse_s = 0.0
+        n_refused = 0
+        depths = iter_depths(mesh, cams, self.batch_rays)
+        for key, (K, P, _) in zip(keys, cams):
+            r0 = time.perf_counter()
+            depth = next(depths)
+            r1 = time.perf_counter()
+            render_s += r1 - r0
+            old = fused.get(key)
+            if old is not None and np.array_equal(old[1], P) and np.array_equal(old[0], K) and np.array_equal(old[2], depth):
+                continue
+            if old is not None and old[2].any():
+                vol.deintegrate(old[2], old[0], old[1])
+            if depth.any():
+                vol.integrate(depth, K, P)
+            fused[key] = (np.array(K, dtype=np.float64), np.array(P, dtype=np.float64), depth)
+            n_refused += 1
+            fuse_s += time.perf_counter() - r1
+        f0 = time.perf_counter()
+        for key in [k for k in fused if k not in views]:
+            K, P, depth = fused.pop(key)
+            if depth.any():
+                vol.deintegrate(depth, K, P)
+            n_refused += 1
+        fuse_s += time.perf_counter() - f0
+        m0 = time.perf_counter()
+        if n_refused or self._mesh is None:
+            self._mesh = vol.extract_mesh()
+        self.last_timing = {
+            "render_ms": 1000 * render_s,
+            "fuse_ms": 1000 * fuse_s,
+            "mesh_ms": 1000 * (time.perf_counter() - m0),
+            "total_ms": 1000 * (time.perf_counter() - t0),
+            "n_refused": n_refused,
+        }
+        return self._mesh
+
+    def reset(self) -> None:
+        """Forget the incremental volume; the next :meth:`update` fuses every view."""
+        self._volume, self._fused, self._mesh = None, {}, None
