@@ -7,14 +7,21 @@ sign) leaves exactly the state that fusing the remaining frames alone gives, in 
 order. The running average tsdf' = (tsdf*W + w*d) / (W + w) is the read-out
 ``sum / W``.
 
-Why parallel over blocks: a block's voxels are updated by one thread only, so the
-updates need no atomics, and the same arithmetic runs for both signs.
+Why plain threads over blocks: the kernels are compiled with ``nogil=True``; the
+caller (:mod:`livepose.core.tsdf.volume`) cuts a frame's blocks into small chunks that
+the calling thread and a few pool threads claim one at a time. A block's voxels are updated by one thread only, so
+the updates need no atomics, and the same arithmetic runs for both signs. numba's own
+``parallel=True`` (OpenMP) pool was measured 5x slower than one thread on a loaded
+2-core machine, because its workers spin at every per-frame barrier; with claimed
+chunks the calling thread never waits for a worker that the OS has not scheduled yet
+(it just does the work itself), and the kernels are safe to call from several Python
+threads at once.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 #: one unit of distance in the stored sums is 1/DIST_SCALE of the truncation distance
 DIST_SCALE = 1 << 15
@@ -42,7 +49,7 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, max_depth, stride, n_samples):
     """Keys of the blocks that the truncation band of one depth map passes through.
 
@@ -64,7 +71,7 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
     cy = K[1, 2]
     inv_vs = 1.0 / voxel_size
     step = 2.0 * trunc / (n_samples - 1) if n_samples > 1 else 0.0
-    for r in prange(rows):
+    for r in range(rows):
         v = r * stride
         for c in range(cols):
             u = c * stride
@@ -90,8 +97,11 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def update_blocks(
+    stats,
+    start,
+    stop,
     slots,
     block_coords,
     tsdf_sum,
@@ -115,19 +125,19 @@ def update_blocks(
     add ``weight_q * round(min(1, (d - z) / trunc) * DIST_SCALE)`` to its tsdf sum and
     ``weight_q`` to its weight sum (colour: ``weight_q * rgb``).
 
-    Returns per slot: (number of voxels updated, number of voxels whose weight went
-    negative, number of voxels with a positive weight afterwards).
+    Processes ``slots[start:stop]`` (one chunk of the frame's blocks) and writes per slot into
+    ``stats`` (n, 3): voxels updated, voxels whose weight went negative, voxels with a
+    positive weight afterwards.
     """
     H, W = depth.shape
     n = slots.shape[0]
-    stats = np.zeros((n, 3), dtype=np.int64)
     fx = K[0, 0]
     fy = K[1, 1]
     cx = K[0, 2]
     cy = K[1, 2]
     inv_trunc = 1.0 / trunc
     B = block_size
-    for j in prange(n):
+    for j in range(start, min(stop, n)):
         s = slots[j]
         ox = block_coords[s, 0] * B
         oy = block_coords[s, 1] * B
@@ -182,10 +192,9 @@ def update_blocks(
         stats[j, 0] = updated
         stats[j, 1] = negative
         stats[j, 2] = alive
-    return stats
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def read_tsdf(slots, tsdf_sum, weight_sum):
     """(n, B^3) float32 tsdf (sum / weight, in units of the truncation) and (n, B^3) bool
     observed mask of the blocks ``slots``; unobserved voxels read 1 (free)."""
@@ -193,7 +202,7 @@ def read_tsdf(slots, tsdf_sum, weight_sum):
     m = tsdf_sum.shape[1]
     tsdf = np.ones((n, m), dtype=np.float32)
     observed = np.zeros((n, m), dtype=np.bool_)
-    for j in prange(n):
+    for j in range(n):
         s = slots[j]
         for i in range(m):
             w = weight_sum[s, i]

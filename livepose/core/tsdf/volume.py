@@ -18,6 +18,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Mapping, Optional
 
 import numpy as np
@@ -28,6 +30,72 @@ from livepose.core.tsdf import _kernels as K_
 __all__ = ["TSDFVolume"]
 
 _FORMAT = "livepose-tsdf/1"
+
+
+def _default_threads() -> int:
+    env = os.environ.get("LIVEPOSE_TSDF_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+_N_THREADS = _default_threads()
+_POOL: Optional[ThreadPoolExecutor] = None
+_POOL_LOCK = threading.Lock()
+#: blocks per chunk that one thread claims at a time
+_CHUNK_BLOCKS = 16
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=_N_THREADS, thread_name_prefix="livepose-tsdf")
+        return _POOL
+
+
+def _run_chunked(job, n_items: int, chunk: int = _CHUNK_BLOCKS) -> None:
+    """Run ``job(start, stop)`` over [0, n_items) in chunks, on this thread and helpers.
+
+    Chunks are claimed under a lock; the caller works too and only waits for chunks a
+    helper has actually claimed, so a helper that is slow to be scheduled costs nothing.
+    """
+    n_chunks = (n_items + chunk - 1) // chunk
+    if _N_THREADS == 1 or n_chunks <= 1:
+        job(0, n_items)
+        return
+    lock = threading.Lock()
+    state = {"next": 0, "done": 0}
+    finished = threading.Event()
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        while True:
+            with lock:
+                i = state["next"]
+                if i >= n_chunks:
+                    return
+                state["next"] = i + 1
+            try:
+                job(i * chunk, min(n_items, (i + 1) * chunk))
+            except BaseException as exc:  # surfaced on the calling thread
+                errors.append(exc)
+            with lock:
+                state["done"] += 1
+                if state["done"] == n_chunks:
+                    finished.set()
+
+    pool = _pool()
+    for _ in range(min(_N_THREADS - 1, n_chunks - 1)):
+        pool.submit(work)
+    work()
+    finished.wait()
+    if errors:
+        raise errors[0]
 
 
 def _check_intrinsics(intrinsics: Any) -> np.ndarray:
@@ -190,10 +258,16 @@ class TSDFVolume:
         world_to_cam = np.ascontiguousarray(np.linalg.inv(pose))
         color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int64)
         use_color = self._color_sum is not None and c.shape[0] > 1
-        return K_.update_blocks(
-            slots, self._coords, self._tsdf_sum, self._weight_sum, color_sum, d, c, use_color, k,
-            world_to_cam, self.voxel_size, self.block_size, self.trunc, self.max_depth, wq,
-        )
+        stats = np.zeros((slots.shape[0], 3), dtype=np.int64)
+
+        def job(start: int, stop: int) -> None:
+            K_.update_blocks(
+                stats, start, stop, slots, self._coords, self._tsdf_sum, self._weight_sum, color_sum, d, c,
+                use_color, k, world_to_cam, self.voxel_size, self.block_size, self.trunc, self.max_depth, wq,
+            )
+
+        _run_chunked(job, slots.shape[0])
+        return stats
 
     def integrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None) -> None:
         """Fuse one depth map.

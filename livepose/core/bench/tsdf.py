@@ -1,0 +1,239 @@
+"""``livepose bench tsdf``: our TSDF engine against Open3D's tensor ``VoxelBlockGrid``.
+
+Both engines get the same frames, already decoded in memory (reading PNGs is not
+timed), the same voxel size, truncation (in voxels), block resolution, maximum depth
+and colour. Ours: integrate every frame, extract a mesh, de-integrate every frame
+(the volume must end empty). Open3D: ``compute_unique_block_coordinates`` +
+``integrate`` per frame (the allocation step is part of the work our ``integrate``
+does too), then ``extract_triangle_mesh``. Both are warmed up first (numba compile,
+Open3D's first call), so steady-state per-frame times are compared.
+
+Open3D's legacy ``ScalableTSDFVolume`` is not used: in open3d 0.20 it returns empty
+meshes on this data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from livepose.core.errors import ConfigError
+
+
+def _load_frames(cfg: Any) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """(depth float32 m, rgb uint8, K (3, 3), pose (4, 4) camera-to-world) per frame."""
+    from livepose.core.datasets import open_dataset
+
+    dataset = open_dataset(cfg.dataset)
+    n = len(dataset)
+    if cfg.max_frames is not None:
+        n = min(n, int(cfg.max_frames))
+    frames = []
+    for i in range(n):
+        f = dataset.frame(i)
+        if f.depth is None:
+            raise ConfigError(f"bench tsdf: dataset {dataset.describe()} has no depth (frame {i})")
+        if f.gt_pose is None or not np.all(np.isfinite(f.gt_pose)):
+            continue  # lost tracking: no pose to fuse with
+        frames.append((np.ascontiguousarray(f.depth, np.float32), np.ascontiguousarray(f.image), f.intrinsics, f.gt_pose))
+    if not frames:
+        raise ConfigError(f"bench tsdf: dataset {dataset.describe()} gave no frame with depth and a valid pose")
+    return frames
+
+
+class _Ours:
+    """Our engine, stepped frame by frame."""
+
+    def __init__(self, p: dict) -> None:
+        from livepose.core.tsdf import TSDFVolume
+
+        self.make = lambda: TSDFVolume(**p)
+        self.vol = self.make()
+
+    def warm_up(self, frame) -> None:
+        d, c, k, pose = frame  # numba compile (or cache load) is not part of the figures
+        warm = self.make()
+        warm.integrate(d, k, pose, color=c)
+        warm.deintegrate(d, k, pose, color=c)
+        warm.integrate(d, k, pose, color=c)
+        warm.extract_mesh()
+
+    def reset(self) -> None:
+        self.vol = self.make()
+
+    def integrate(self, frame) -> None:
+        d, c, k, pose = frame
+        self.vol.integrate(d, k, pose, color=c)
+
+    def deintegrate(self, frame) -> None:
+        d, c, k, pose = frame
+        self.vol.deintegrate(d, k, pose, color=c)
+
+    def mesh_faces(self) -> int:
+        return int(len(self.vol.extract_mesh().faces))
+
+
+class _Open3D:
+    """Open3D's tensor VoxelBlockGrid with the same parameters, stepped frame by frame."""
+
+    def __init__(self, p: dict, block_count: int) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self.o3d, self.o3c, self.p, self.block_count = o3d, o3c, p, block_count
+        self.grid = self.make()
+        self.touch_s = 0.0
+
+    def make(self):
+        o3c, p = self.o3c, self.p
+        names = ("tsdf", "weight", "color") if p["color"] else ("tsdf", "weight")
+        dtypes = (o3c.float32,) * len(names)
+        channels = ((1), (1), (3)) if p["color"] else ((1), (1))
+        return self.o3d.t.geometry.VoxelBlockGrid(names, dtypes, channels, voxel_size=p["voxel_size"],
+                                                  block_resolution=p["block_size"], block_count=self.block_count,
+                                                  device=self.o3c.Device("CPU:0"))
+
+    def convert(self, frame):
+        """Open3D tensors of a frame, made before timing (our engine gets numpy arrays as they are)."""
+        d, c, k, pose = frame
+        o3d, o3c = self.o3d, self.o3c
+        return (
+            o3d.t.geometry.Image(o3c.Tensor(d)),
+            o3d.t.geometry.Image(o3c.Tensor(c)).to(o3c.float32),
+            o3c.Tensor(np.asarray(k, np.float64)),
+            o3c.Tensor(np.linalg.inv(pose)),  # world-to-camera
+        )
+
+    def reset(self) -> None:
+        self.grid = self.make()
+
+    def integrate(self, item, grid=None) -> None:
+        grid = grid or self.grid
+        p = self.p
+        depth, color, k, extrinsic = item
+        t0 = time.perf_counter()
+        coords = grid.compute_unique_block_coordinates(depth, k, extrinsic, 1.0, p["max_depth"], p["trunc_voxels"])
+        self.touch_s += time.perf_counter() - t0
+        if p["color"]:
+            grid.integrate(coords, depth, color, k, extrinsic, 1.0, p["max_depth"], p["trunc_voxels"])
+        else:
+            grid.integrate(coords, depth, k, extrinsic, 1.0, p["max_depth"], p["trunc_voxels"])
+
+    def mesh_faces(self) -> int:
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=1.0)
+        return int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
+
+
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+def run_pass(frames, items, ours: _Ours, theirs: _Open3D) -> dict[str, Any]:
+    """One pass, both engines interleaved frame by frame so that load spikes on a shared
+    machine hit both alike: integrate all; mesh; de-integrate all (ours) while Open3D
+    integrates the same frame into a fresh grid (a second, load-matched reference)."""
+    ours.reset()
+    theirs.reset()
+    theirs.touch_s = 0.0
+    o_int = t_int = o_deint = t_int2 = 0.0
+    for frame, item in zip(frames, items):
+        o_int += _timed(ours.integrate, frame)
+        t_int += _timed(theirs.integrate, item)
+    blocks, memory = ours.vol.n_blocks, ours.vol.memory_bytes()
+    t0 = time.perf_counter()
+    o_faces = ours.mesh_faces()
+    o_mesh = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    t_faces = theirs.mesh_faces()
+    t_mesh = time.perf_counter() - t0
+    t_blocks = int(theirs.grid.hashmap().size())
+    second = theirs.make()
+    for frame, item in zip(frames, items):
+        o_deint += _timed(ours.deintegrate, frame)
+        t_int2 += _timed(theirs.integrate, item, second)
+    if ours.vol.n_blocks != 0:
+        raise RuntimeError(f"bench tsdf: {ours.vol.n_blocks} blocks left after de-integrating every frame")
+    n = len(frames)
+    return {
+        "ours_integrate_ms": 1e3 * o_int / n,
+        "ours_deintegrate_ms": 1e3 * o_deint / n,
+        "ours_mesh_ms": 1e3 * o_mesh,
+        # both Open3D passes integrate every frame into an empty grid: their mean
+        "open3d_integrate_ms": 1e3 * (t_int + t_int2) / (2 * n),
+        "open3d_touch_ms": 1e3 * theirs.touch_s / (2 * n),
+        "open3d_mesh_ms": 1e3 * t_mesh,
+        "ours_blocks": blocks,
+        "open3d_blocks": t_blocks,
+        "ours_memory_mb": memory / 1e6,
+        "ours_faces": o_faces,
+        "open3d_faces": t_faces,
+    }
+
+
+def _best(runs: list[dict], key: str) -> float:
+    return min(r[key] for r in runs)
+
+
+def main(argv: Sequence[str]) -> int:
+    from livepose.core.config import compose
+
+    cfg = compose("bench_tsdf", list(argv))
+    p = {
+        "voxel_size": float(cfg.tsdf.voxel_size),
+        "trunc_voxels": float(cfg.tsdf.trunc_voxels),
+        "max_depth": float(cfg.tsdf.max_depth),
+        "block_size": int(cfg.tsdf.block_size),
+        "color": bool(cfg.tsdf.color),
+    }
+    repeats = int(cfg.get("repeats", 1) or 1)
+    frames = _load_frames(cfg)
+    ours = _Ours(p)
+    ours.warm_up(frames[0])
+    probe = ours.make()  # size Open3D's hash map from our block count (Open3D does not grow it on CPU)
+    for f in frames[:: max(1, len(frames) // 50)]:
+        probe.integrate(f[0], f[2], f[3])
+    theirs = _Open3D(p, block_count=max(4096, 4 * probe.n_blocks * max(1, len(frames) // 50)))
+    del probe
+    items = [theirs.convert(f) for f in frames]
+    theirs.integrate(items[0], theirs.make())  # warm-up
+    runs = [run_pass(frames, items, ours, theirs) for _ in range(repeats)]
+    best = {k: min(r[k] for r in runs) for k in runs[0]}
+    o_int, o_deint, o_mesh = best["ours_integrate_ms"], best["ours_deintegrate_ms"], best["ours_mesh_ms"]
+    t_int, t_mesh, t_touch = best["open3d_integrate_ms"], best["open3d_mesh_ms"], best["open3d_touch_ms"]
+    h, w = frames[0][0].shape
+    print(f"TSDF benchmark: {len(frames)} frames {w}x{h}, voxel {p['voxel_size'] * 100:g} cm, "
+          f"trunc {p['trunc_voxels']:g} voxels, blocks of {p['block_size']}^3, max depth {p['max_depth']:g} m, "
+          f"colour {'on' if p['color'] else 'off'}; {os.cpu_count()} CPUs ({platform.machine()}); "
+          f"best of {repeats} interleaved passes")
+    print(f"{'':<30}{'livepose':>12}{'Open3D':>12}{'ratio':>8}")
+    print(f"{'integrate (ms/frame)':<30}{o_int:>12.2f}{t_int:>12.2f}{o_int / t_int:>8.2f}")
+    print(f"{'  Open3D block allocation':<30}{'':>12}{t_touch:>12.2f}")
+    print(f"{'  Open3D voxel update':<30}{'':>12}{t_int - t_touch:>12.2f}{o_int / (t_int - t_touch):>8.2f}")
+    print(f"{'de-integrate (ms/frame)':<30}{o_deint:>12.2f}{'n/a':>12}{o_deint / t_int:>8.2f}")
+    print(f"{'mesh extraction (ms)':<30}{o_mesh:>12.1f}{t_mesh:>12.1f}{o_mesh / t_mesh:>8.2f}")
+    r0 = runs[0]
+    print(f"{'blocks':<30}{r0['ours_blocks']:>12d}{r0['open3d_blocks']:>12d}")
+    print(f"{'mesh faces':<30}{r0['ours_faces']:>12d}{r0['open3d_faces']:>12d}")
+    print(f"{'volume memory (MB)':<30}{r0['ours_memory_mb']:>12.1f}")
+    print("ratio = livepose / Open3D integrate per frame (allocation + update for both; "
+          "de-integration has no Open3D counterpart)")
+    result = {
+        "voxel_size": p["voxel_size"],
+        "frames": len(frames),
+        "ours_integrate_ms": round(o_int, 3),
+        "ours_deintegrate_ms": round(o_deint, 3),
+        "ours_mesh_ms": round(o_mesh, 1),
+        "open3d_integrate_ms": round(t_int, 3),
+        "open3d_mesh_ms": round(t_mesh, 1),
+        "integrate_ratio": round(o_int / t_int, 3),
+        "deintegrate_ratio": round(o_deint / t_int, 3),
+    }
+    print(json.dumps(result))
+    return 0
