@@ -1,0 +1,19 @@
+# Atlas (Murez et al. 2020): 2D features back-projected into a voxel grid as a running
+# average (SUM and COUNT), a 3D CNN predicts the TSDF. Linear in the features, so a
+# stale bundle is de-integrated exactly. Node passed to the method's build().
+name: atlas
+weights: default        # default = the shipped CPU-trained reduced model (livepose/plugins/atlas/weights/);
+                        # or a path: a livepose final.pt, or the official Lightning final.ckpt
+                        # (then set model: to the official sizes, see docs/atlas.md)
+store: features         # features: keep each keyframe's feature map (fast F-) | images: recompute it
+margin_blocks: 1        # re-predict the TSDF this many blocks (of block_size voxels) around a change
+context_blocks: 1       # extra input blocks around the re-predicted region
+block_size: 8           # voxels per block edge of the sparse feature volume (multiple of 8)
+frac_bits: 16           # fixed-point bits of the stored feature sums (exact de-integration)
+threads: 1              # torch intra-op threads
+# Architecture; null = take it from the weights file. The official values are
+# backbone_width 64, backbone_layers [3,4,6,3], fpn_channels 256, channels [32,64,128,256],
+# layers_down [1,2,3,4], layers_up [3,2,1], voxel_size 0.04, image_size [640,480].
+model: null
+# Atlas's own training keys (`livepose train method=atlas`); see docs/atlas.md for the shipped run.
+train: {}             # gt_stride, frames_per_sample, window, crop, val_samples (see train.py)

@@ -1,0 +1,284 @@
+"""``livepose train method=atlas``: train a (reduced) Atlas on scenes with depth.
+
+Ground truth follows the original's recipe (METHODS.md 3.1) with livepose's engine: one
+:class:`~livepose.core.tsdf.TSDFVolume` per head voxel size (trunc 3 voxels, max depth
+3 m) fused from the scene's depth maps. The engine only allocates voxels near the
+surface, so free space is added as the original has it: a voxel seen in front of the
+measured depth (by more than the truncation) is a known +1.
+
+A sample is a random set of frames from a window of the sequence, back-projected into a
+random block-aligned crop of the scene grid, exactly as inference back-projects (same
+pre-processing, same nearest-pixel rule), but with float sums so gradients reach the
+2D network. The loop itself is the shared harness (:func:`livepose.core.training.fit`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from livepose.core.config import get, to_plain
+from livepose.core.errors import ConfigError
+from livepose.plugins.atlas.model import REDUCED_MODEL, AtlasConfig, AtlasNet, tsdf_loss
+from livepose.plugins.atlas.reconstruction import feature_intrinsics, preprocess
+from livepose.plugins.atlas.volume import backproject_frame
+
+# Atlas's own training keys (``method.train.*``); the common ones (optim, data, out_dir,
+# seed, export) come from ``livepose/configs/train.yaml``.
+DEFAULT_TRAIN = {
+    "gt_stride": 2,  # every n-th loaded frame is fused into the ground truth
+    "frames_per_sample": 8,
+    "window": 60,  # a sample's frames come from this many consecutive loaded frames
+    "crop": [40, 40, 32],  # finest voxels; multiples of the block size
+    "val_samples": 4,
+}
+
+
+@dataclass
+class SceneData:
+    """One training scene: pre-processed images, poses and the dense GT grids.
+
+    ``origin`` is the fine voxel index of grid voxel (0, 0, 0) (a multiple of the
+    block size); ``tsdf[s]``/``observed[s]`` are (X_s, Y_s, Z_s) for head ``s``
+    (coarse to fine), X_s = X / 2**(n_scales - 1 - s).
+    """
+
+    name: str
+    images: torch.Tensor  # (N, 3, h, w) float32 RGB 0..255 at cfg.image_size
+    k_feat: np.ndarray  # (3, 3) at feature resolution (shared by all frames)
+    poses: np.ndarray  # (N, 4, 4) camera-to-world
+    origin: np.ndarray  # (3,) int64
+    tsdf: list[torch.Tensor]
+    observed: list[torch.Tensor]
+
+
+def _seen_free(dims, origin_world, voxel, depths, k_depth, poses, trunc, max_depth) -> np.ndarray:
+    """Voxels that some depth map sees in front of its surface by more than ``trunc``."""
+    axes = [np.arange(d) for d in dims]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float64) * voxel + origin_world
+    free = np.zeros(grid.shape[0], bool)
+    h, w = depths.shape[1:]
+    for depth, pose in zip(depths, poses):
+        w2c = np.linalg.inv(pose)
+        cam = grid @ w2c[:3, :3].T + w2c[:3, 3]
+        z = cam[:, 2]
+        ok = z > 1e-6
+        px = np.full(z.shape, -1, np.int64)
+        py = np.full(z.shape, -1, np.int64)
+        px[ok] = np.floor(k_depth[0, 0] * cam[ok, 0] / z[ok] + k_depth[0, 2] + 0.5).astype(np.int64)
+        py[ok] = np.floor(k_depth[1, 1] * cam[ok, 1] / z[ok] + k_depth[1, 2] + 0.5).astype(np.int64)
+        ok &= (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        d = np.zeros(z.shape, np.float32)
+        d[ok] = depth[py[ok], px[ok]]
+        free |= ok & (d > 0) & (z < d - trunc) & (z <= max_depth)
+    return free.reshape(dims)
+
+
+def prepare_scene(dataset: Any, cfg: AtlasConfig, frame_stride: int, gt_stride: int, block_size: int = 8,
+                  max_frames: Optional[int] = None) -> SceneData:
+    """Read a dataset once: images at ``cfg.image_size`` and GT grids at every head scale."""
+    from livepose.core.tsdf import TSDFVolume
+
+    indices = list(range(0, len(dataset), max(1, frame_stride)))
+    if max_frames:
+        indices = indices[: int(max_frames)]
+    images, poses, depths = [], [], []
+    k_img = None
+    for i in indices:
+        frame = dataset.frame(i)
+        if frame.depth is None or frame.gt_pose is None or not np.all(np.isfinite(frame.gt_pose)):
+            continue
+        img, k_img = preprocess(frame, cfg.image_size)
+        images.append(img[0])
+        poses.append(np.asarray(frame.gt_pose, np.float64))
+        depths.append(np.asarray(frame.depth, np.float32))
+        k_depth = np.asarray(frame.intrinsics, np.float64)
+    if len(images) < 2:
+        raise ConfigError(f"training scene {getattr(dataset, 'scene', dataset)}: needs >= 2 frames with depth and pose")
+    poses_arr = np.stack(poses)
+    depth_arr = np.stack(depths)
+    gt_idx = list(range(0, len(images), max(1, gt_stride)))
+    head_sizes = cfg.head_voxel_sizes()
+    fine = cfg.voxel_size
+    vols = []
+    for vs in head_sizes:
+        vol = TSDFVolume(voxel_size=vs, trunc_voxels=3.0, max_depth=cfg.max_depth, block_size=8)
+        for j in gt_idx:
+            vol.integrate(depth_arr[j], k_depth, poses_arr[j])
+        vols.append(vol)
+    ijk_f, _, _ = vols[-1].voxels()
+    lo = np.floor_divide(ijk_f.min(axis=0), block_size) * block_size - block_size
+    hi = (np.floor_divide(ijk_f.max(axis=0), block_size) + 2) * block_size
+    dims_fine = hi - lo
+    tsdfs, observed = [], []
+    for s, (vs, vol) in enumerate(zip(head_sizes, vols)):
+        factor = int(round(vs / fine))
+        dims = dims_fine // factor
+        origin_s = lo // factor
+        t = np.ones(tuple(dims), np.float32)
+        o = _seen_free(tuple(dims), origin_s * vs, vs, depth_arr[gt_idx], k_depth, poses_arr[gt_idx], vol.trunc, cfg.max_depth)
+        ijk, tsdf, _ = vol.voxels()
+        rel = ijk - origin_s
+        inside = np.all((rel >= 0) & (rel < dims), axis=1)
+        rel, tsdf = rel[inside], tsdf[inside]
+        t[rel[:, 0], rel[:, 1], rel[:, 2]] = tsdf
+        o[rel[:, 0], rel[:, 1], rel[:, 2]] = True
+        tsdfs.append(torch.from_numpy(t))
+        observed.append(torch.from_numpy(o))
+    name = f"{getattr(dataset, 'name', 'scene')}:{getattr(dataset, 'scene', '?')}"
+    return SceneData(name, torch.stack(images), feature_intrinsics(k_img), poses_arr, lo.astype(np.int64), tsdfs, observed)
+
+
+def backproject_dense(
+    net: AtlasNet, images: torch.Tensor, k_feat: np.ndarray, poses: np.ndarray, crop_lo: np.ndarray, crop_dims: Sequence[int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Differentiable Atlas back-projection of a few frames into a dense crop.
+
+    images (N, 3, h, w); crop_lo (3,) fine voxel index of the crop's voxel (0, 0, 0).
+    Returns the mean features (C, X, Y, Z) and the counts (X, Y, Z).
+    """
+    cfg = net.cfg
+    feats = net.features2d(images)  # (N, C, h/4, w/4)
+    n, c, h, w = feats.shape
+    dims = [int(v) for v in crop_dims]
+    total = dims[0] * dims[1] * dims[2]
+    sums = feats.new_zeros((c, total))
+    counts = torch.zeros(total, dtype=torch.float32)
+    for i in range(n):
+        lo = np.asarray(crop_lo, dtype=np.int64)
+        ijk, pix = backproject_frame((h, w), k_feat, poses[i], cfg.voxel_size, cfg.max_depth, (lo, lo + np.array(dims) - 1))
+        rel = ijk - torch.as_tensor(lo)
+        lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+        sums = sums.index_add(1, lin, feats[i].reshape(c, h * w)[:, pix])
+        counts.index_add_(0, lin, torch.ones_like(lin, dtype=torch.float32))
+    mean = sums / counts.clamp(min=1)
+    return mean.view(c, *dims), counts.view(*dims)
+
+
+def sample_batches(scenes: Sequence[SceneData], params: Mapping[str, Any], rng: np.random.Generator, block: int = 8) -> Iterator[dict]:
+    """Endless random samples: scene, frame set, block-aligned crop (all from ``rng``)."""
+    crop = np.array(params["crop"], dtype=np.int64)
+    while True:
+        scene = scenes[int(rng.integers(len(scenes)))]
+        n = scene.images.shape[0]
+        window = min(int(params["window"]), n)
+        start = int(rng.integers(0, n - window + 1))
+        k = min(int(params["frames_per_sample"]), window)
+        idx = np.sort(rng.choice(np.arange(start, start + window), size=k, replace=False))
+        dims = np.array(scene.tsdf[-1].shape)
+        crop_dims = np.minimum(crop, dims)
+        # centre the crop near the cameras' look-at points, jittered by whole blocks
+        look = scene.poses[idx, :3, 3] + scene.poses[idx, :3, 2] * 1.5
+        centre = np.round(look.mean(axis=0) / params["voxel_size"]).astype(np.int64) - scene.origin
+        lo = centre - crop_dims // 2 + rng.integers(-1, 2, 3) * block
+        lo = np.clip((lo // block) * block, 0, dims - crop_dims)
+        yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims}
+
+
+def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    """Atlas loss of one sample (see :func:`livepose.plugins.atlas.model.tsdf_loss`)."""
+    scene: SceneData = batch["scene"]
+    idx, lo, dims = batch["frames"], batch["lo"], batch["dims"]
+    mean, counts = backproject_dense(net, scene.images[idx], scene.k_feat, scene.poses[idx], scene.origin + lo, dims)
+    preds = net.forward3d(mean[None])
+    targets, masks = [], []
+    n_scales = len(preds)
+    for s in range(n_scales):
+        f = 2 ** (n_scales - 1 - s)
+        sl = tuple(slice(int(lo[d]) // f, (int(lo[d]) + int(dims[d])) // f) for d in range(3))
+        targets.append(scene.tsdf[s][sl][None, None])
+        masks.append(scene.observed[s][sl][None, None])
+    loss, per_scale = tsdf_loss(preds, targets, masks)
+    return loss, {f"loss_s{s}": v for s, v in enumerate(per_scale)}
+
+
+def _merged_params(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    params = dict(DEFAULT_TRAIN)
+    user = to_plain(get(cfg, "method.train")) or {}
+    for key, value in user.items():
+        if key not in params:
+            raise ConfigError(f"method.train.{key}: unknown atlas training key; known: {sorted(params)}")
+        params[key] = value
+    crop = [int(v) for v in params["crop"]]
+    if len(crop) != 3 or any(v <= 0 or v % 8 for v in crop):
+        raise ConfigError(f"method.train.crop: expected three positive multiples of 8, got {params['crop']}")
+    return params
+
+
+def _out_dir(cfg: Mapping[str, Any]) -> Path:
+    out = get(cfg, "out_dir")
+    if out:
+        return Path(str(out))
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except Exception:  # noqa: BLE001 - not under @hydra.main (compose() in tests)
+        return Path("outputs/train/atlas")
+
+
+def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """Train Atlas with the shared harness; writes ``out_dir/final.pt`` and returns figures.
+
+    ``cfg`` is the composed ``train`` config: ``method`` (the atlas node; ``model`` is the
+    architecture, ``train`` Atlas's sampling keys), ``optim``, ``data``, ``out_dir``,
+    ``seed``, ``export``.
+    """
+    import shutil
+
+    from livepose.core.datasets import open_dataset
+    from livepose.core.training import fit
+    from livepose.core.training.data import scene_configs
+
+    params = _merged_params(cfg)
+    model_cfg = AtlasConfig.from_mapping(to_plain(get(cfg, "method.model")) or REDUCED_MODEL)
+    params["voxel_size"] = model_cfg.voxel_size
+    optim = dict(to_plain(get(cfg, "optim")) or {})
+    optim["seed"] = int(get(cfg, "seed", 0) or 0)
+    torch.set_num_threads(int(optim.get("threads", 1)))
+    stride = int(get(cfg, "data.stride", 1) or 1)
+
+    def load(configs: Any, max_frames: Optional[int]) -> list[SceneData]:
+        out = []
+        for c in scene_configs(configs):
+            ds = open_dataset(dict(c))
+            out.append(prepare_scene(ds, model_cfg, stride, int(params["gt_stride"]), max_frames=max_frames))
+        return out
+
+    t0 = time.monotonic()
+    scenes = load(get(cfg, "data.train_scenes"), get(cfg, "data.max_frames"))
+    if not scenes:
+        raise ConfigError("data.train_scenes: no training scenes given")
+    val_scenes = load(get(cfg, "data.val_scenes"), get(cfg, "data.val_max_frames"))
+    prep_s = time.monotonic() - t0
+    torch.manual_seed(optim["seed"])
+    net = AtlasNet(model_cfg)
+
+    def make_batches(split: str, rng: np.random.Generator):
+        return sample_batches(scenes, params, rng)
+
+    def validate(model: torch.nn.Module) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for scene in val_scenes:
+            gen = sample_batches([scene], params, np.random.default_rng(12345))
+            out[f"val_loss[{scene.name}]"] = float(np.mean([float(sample_loss(model, next(gen))[0]) for _ in range(int(params["val_samples"]))]))
+        return out
+
+    meta = {"model": model_cfg.to_dict(), "train": params, "prep_seconds": prep_s,
+            "train_scenes": [s.name for s in scenes], "val_scenes": [s.name for s in val_scenes]}
+    out_dir = _out_dir(cfg)
+    result = fit(net, make_batches, sample_loss, optim, out_dir, validate=validate, meta=meta,
+                 resume=bool(get(cfg, "resume", True)))
+    export = get(cfg, "export")
+    if export:
+        Path(str(export)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(result.weights, str(export))
+    return {"steps": result.steps, "final_loss": result.final_loss, **result.metrics,
+            "train_seconds": round(result.seconds, 1), "prep_seconds": round(prep_s, 1),
+            "weights": str(result.weights), "export": str(export) if export else None}
