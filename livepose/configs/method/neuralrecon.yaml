@@ -1,0 +1,24 @@
+# NeuralRecon (Sun et al. 2021) with the learned de-integration GRU G- (livepose paper, Sec. 4.4).
+# Node passed to the method's build(); `livepose train method=neuralrecon` reads train.*.
+name: neuralrecon
+weights: default      # a livepose weights file (final.pt of livepose train); default = the shipped small CPU model
+untrained: false      # true: random weights (tests only)
+threads: null         # torch threads at inference; null = leave as is
+model: {}             # inference overrides of the network config stored with the weights,
+                      # e.g. {z_placement: centre} for scenes whose floor is not at z = 0, n_vox, thresholds
+train:
+  posestream: {name: simulated, preset: scannet_like, seed: 0}   # the dynamic poses the trace is recorded with
+  filter: null        # scheduler filter settings for the trace (null = filter/default: 9 keyframes, 0.45 m)
+  update_fraction: 0.7  # share of episodes that de-integrate and re-integrate a bundle
+  init: null          # start from these weights (a final.pt)
+  model:              # the network trained on the CPU (NeuralReconConfig); the original is 640x480, 96^3 at 4 cm, width 1
+    image_height: 96
+    image_width: 128
+    n_vox: 32
+    voxel_size: 0.08
+    alpha: 0.5
+    width: 0.5
+    max_depth: 3.0
+    z_placement: floor
+    floor_z: -0.2
+    train_num_sample: [256, 1024, 4096]

@@ -1,0 +1,236 @@
+"""``livepose train method=neuralrecon``: G+ and G- trained with the time-dependent ground truth.
+
+Data. Each training scene is replayed through the core scheduler (:class:`OnlineSession`,
+strategy ``deintegrate``) with a pose stream (``method.train.posestream``, by default the
+``simulated`` / ``scannet_like`` stream), and the sequence of calls the scheduler makes
+(integrate bundle, de-integrate stale bundle, re-integrate with new poses) is recorded
+once: the *trace*. Frames are decoded at the network size by the shared
+:class:`~livepose.core.training.data.SceneCache`.
+
+Episodes (one optimiser step each; every choice comes from the harness's ``rng``):
+
+- *update episode*: integrate a neighbouring bundle, integrate the target bundle with the
+  poses it was integrated with, de-integrate it with those stale poses (G-), re-integrate
+  it with its corrected poses (G+);
+- *integration episode*: two or three consecutive integrations (G+ only).
+
+Each episode starts from an empty scene. After every step the loss (occupancy BCE +
+log-TSDF L1, per level, as NeuralRecon) is taken against the live ground truth of that
+moment, the paper's Eq. 1: the GT depths of the frames integrated *now*, each fused with
+the pose it is integrated with now (:func:`geometry.fuse_tsdf_at`, NeuralRecon's fusion
+rule, one truncation of 3 voxels per level). The hidden state passed between steps is
+detached (truncated back-propagation, one step deep).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+import torch
+
+from livepose.core.config import get, to_plain
+from livepose.core.errors import ConfigError
+from livepose.core.interfaces import Deintegrator, Frame, Integrator, MethodParts, Reconstruction
+from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
+from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
+
+__all__ = ["Call", "record_trace", "make_episodes", "run_episode", "train"]
+
+
+@dataclass
+class Call:
+    """One scheduler call: ``op`` ('integrate' | 'deintegrate'), frame indices, (N, 4, 4) poses."""
+
+    op: str
+    frames: tuple
+    poses: np.ndarray
+
+
+class _NullScene(Reconstruction):
+    def extract_mesh(self):  # pragma: no cover - never asked during recording
+        import trimesh
+
+        return trimesh.Trimesh()
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state) -> None:
+        pass
+
+
+class _Recorder(Integrator, Deintegrator):
+    def __init__(self, log: list, op: str) -> None:
+        self.log, self.op = log, op
+
+    def integrate(self, reconstruction, bundle) -> None:
+        self.log.append(Call("integrate", tuple(bundle.frame_indices), bundle.poses.copy()))
+
+    def deintegrate(self, reconstruction, bundle) -> None:
+        self.log.append(Call("deintegrate", tuple(bundle.frame_indices), bundle.poses.copy()))
+
+
+def record_trace(stream: Any, n_frames: int, filter_cfg: Any = None) -> list[Call]:
+    """Replay a :class:`PoseStream` through the scheduler (strategy ``deintegrate``); return its calls."""
+    from livepose.core.scheduler.session import OnlineSession
+
+    log: list[Call] = []
+    parts = MethodParts(new_reconstruction=_NullScene, integrator=_Recorder(log, "integrate"),
+                        deintegrator=_Recorder(log, "deintegrate"))
+    session = OnlineSession(parts, "deintegrate", filter_cfg)
+    events = {t: poses for t, poses in stream.events()}
+    dummy = np.zeros((1, 1, 3), dtype=np.uint8)
+    for t in range(n_frames):
+        issued = events.get(t, {})
+        own = issued.get(t)
+        session.add_frame(Frame(t, dummy, np.eye(3)), own if own is not None else np.full((4, 4), np.nan))
+        others = {f: p for f, p in issued.items() if f != t}
+        if others:
+            session.update_poses(others)
+        session.step()
+    return log
+
+
+def make_episodes(trace: list[Call]) -> list[list[Call]]:
+    """Every update episode the trace offers (see the module docstring)."""
+    episodes = []
+    for j, call in enumerate(trace):
+        if call.op != "deintegrate" or j + 1 >= len(trace) or trace[j + 1].op != "integrate":
+            continue
+        target = Call("integrate", call.frames, call.poses)
+        ctx = next((c for c in reversed(trace[:j]) if c.op == "integrate" and set(c.frames) != set(call.frames)), None)
+        episodes.append(([ctx] if ctx is not None else []) + [target, call, trace[j + 1]])
+    return episodes
+
+
+class _Scene:
+    """A training scene: frames at the network size, its trace and its episodes."""
+
+    def __init__(self, cache: Any, trace: list[Call]) -> None:
+        self.cache = cache
+        self.trace = trace
+        self.integrations = [i for i, c in enumerate(trace) if c.op == "integrate"]
+        self.updates = make_episodes(trace)
+
+
+def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float) -> tuple[torch.Tensor, dict]:
+    """Run the calls from an empty scene; return the mean step loss and per-kind figures."""
+    state = model.new_state()
+    integrated: dict[int, np.ndarray] = {}
+    losses, figures = [], {"new": [], "deint": [], "reint": []}
+    seen: set = set()
+    for call in calls:
+        frames = [scene.cache.frame(i) for i in call.frames]
+        if call.op == "integrate":
+            kind = "reint" if frozenset(call.frames) in seen else "new"
+            for i, p in zip(call.frames, call.poses):
+                integrated[i] = p
+            seen.add(frozenset(call.frames))
+        else:
+            kind = "deint"
+            for i in call.frames:
+                integrated.pop(i, None)
+        gt_frames = [scene.cache.frame(i) for i in integrated]
+        gt_poses = np.stack([integrated[i] for i in integrated]) if integrated else np.zeros((0, 4, 4))
+
+        def gt(level: int, points: np.ndarray, _f=gt_frames, _p=gt_poses) -> np.ndarray:
+            trunc = 3.0 * model.cfg.voxel_size * 2 ** (2 - level)
+            return fuse_tsdf_at(points, [f.depth for f in _f], [f.intrinsics for f in _f], _p, trunc, max_depth)
+
+        images = torch.from_numpy(np.stack([f.image for f in frames]))
+        ks = np.stack([f.intrinsics for f in frames])
+        res = model.process_fragment(state, images, ks, call.poses, mode=call.op, gt=gt)
+        if res.loss is not None:
+            losses.append(res.loss)
+            figures[kind].append(float(res.loss.detach()))
+    loss = torch.stack(losses).mean() if losses else torch.zeros((), requires_grad=True)
+    return loss, {f"loss_{k}": float(np.mean(v)) for k, v in figures.items() if v}
+
+
+def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mapping[str, Any], filter_cfg: Any,
+          max_frames: Optional[int]) -> _Scene:
+    from livepose.core.datasets import open_dataset
+    from livepose.core.plugins import get_posestream
+    from livepose.core.training.data import SceneCache
+
+    dataset = open_dataset(dict(cfg_node))
+    stream = get_posestream(str(posestream.get("name", "simulated"))).make(dict(posestream), dataset)
+    n = len(dataset) if not max_frames else min(len(dataset), int(max_frames))
+    trace = record_trace(stream, n, filter_cfg)
+    if not trace:
+        raise ConfigError(f"training scene {dict(cfg_node)}: the scheduler issued no bundle in {n} frames")
+    return _Scene(SceneCache(dataset, size), trace)
+
+
+def train(cfg: Any) -> dict:
+    """Train from the composed ``train`` config; write final.pt (and ``export``); return figures."""
+    from livepose.core.training import fit
+    from livepose.core.training.data import scene_configs
+
+    method = to_plain(get(cfg, "method")) or {}
+    tcfg = dict(method.get("train") or {})
+    model_cfg = NeuralReconConfig.from_mapping({**dict(tcfg.get("model") or {}), **dict(method.get("model") or {})})
+    size = (model_cfg.image_height, model_cfg.image_width)
+    posestream = dict(tcfg.get("posestream") or {"name": "simulated", "preset": "scannet_like"})
+    filter_cfg = tcfg.get("filter")
+    p_update = float(tcfg.get("update_fraction", 0.7))
+    torch.set_num_threads(int(get(cfg, "optim.threads", 1) or 1))
+    t0 = time.monotonic()
+    scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.max_frames")) for c in scene_configs(get(cfg, "data.train_scenes"))]
+    val_scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.val_max_frames"))
+                  for c in scene_configs(get(cfg, "data.val_scenes"))]
+    prep_seconds = time.monotonic() - t0
+    model = NeuralRecon(model_cfg)
+    init = tcfg.get("init")
+    if init:
+        from livepose.plugins.neuralrecon.method import load_model
+
+        model.load_state_dict(load_model(init).state_dict())
+
+    def make_batches(split: str, rng: np.random.Generator):
+        while True:
+            s = int(rng.integers(len(scenes)))
+            scene = scenes[s]
+            if scene.updates and rng.random() < p_update:
+                yield s, scene.updates[int(rng.integers(len(scene.updates)))]
+            else:
+                k = int(rng.integers(len(scene.integrations)))
+                first = max(0, k - int(rng.integers(1, 3)))
+                yield s, [scene.trace[i] for i in scene.integrations[first: k + 1]]
+
+    def loss_fn(m: NeuralRecon, batch):
+        s, calls = batch
+        return run_episode(m, scenes[s], calls, model_cfg.max_depth)
+
+    def validate(m: NeuralRecon) -> dict:
+        rng = np.random.default_rng(0)
+        figs: dict[str, list] = {}
+        for scene in val_scenes:
+            picks = [scene.updates[int(i)] for i in rng.permutation(len(scene.updates))[:2]]
+            if not picks:
+                k = scene.integrations
+                picks = [[scene.trace[i] for i in k[:2]]]
+            for calls in picks:
+                _, f = run_episode(m, scene, calls, model_cfg.max_depth)
+                for key, v in f.items():
+                    figs.setdefault("val_" + key, []).append(v)
+        return {k: float(np.mean(v)) for k, v in figs.items()}
+
+    out_dir = get(cfg, "out_dir") or "outputs/train/neuralrecon"
+    counts = {"train_scenes": len(scenes), "update_episodes": sum(len(s.updates) for s in scenes),
+              "integrations": sum(len(s.integrations) for s in scenes)}
+    meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon"}
+    result = fit(model, make_batches, loss_fn, dict(to_plain(get(cfg, "optim")) or {}, seed=int(get(cfg, "seed", 0))),
+                 out_dir, validate=validate if val_scenes else None, meta=meta, resume=bool(get(cfg, "resume", True)))
+    export = get(cfg, "export")
+    if export:
+        Path(str(export)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(result.weights, str(export))
+    return {"steps": result.steps, "final_loss": result.final_loss, "metrics": result.metrics,
+            "seconds": round(result.seconds, 1), "prep_seconds": round(prep_seconds, 1), **counts,
+            "weights": str(result.weights), "export": str(export) if export else None}

@@ -1,0 +1,97 @@
+"""NeuralRecon training data: the scheduler trace, update episodes, the live GT per step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from livepose.core.posestream.stream import PoseStream
+from livepose.core.training.data import TrainFrame
+from livepose.plugins.neuralrecon.train import Call, _Scene, make_episodes, record_trace, run_episode
+
+
+def _moving_poses(n: int, step: float = 0.2) -> np.ndarray:
+    p = np.repeat(np.eye(4)[None], n, 0)
+    p[:, 0, 3] = np.arange(n) * step
+    return p
+
+
+def _stream_with_correction() -> PoseStream:
+    """Frames 0..7, each its own estimate at t = frame; at t = 6 frames 0, 1 move by 0.5 m."""
+    n = 8
+    poses = _moving_poses(n)
+    issued = list(range(n))
+    frame = list(range(n))
+    est = list(poses)
+    for f in (0, 1):
+        corrected = poses[f].copy()
+        corrected[1, 3] += 0.5
+        issued.append(6)
+        frame.append(f)
+        est.append(corrected)
+    order = np.argsort(np.array(issued), kind="stable")
+    return PoseStream(np.array(issued)[order], np.array(frame)[order], np.stack(est)[order])
+
+
+def test_trace_records_new_deintegrate_and_reintegrate_calls():
+    trace = record_trace(_stream_with_correction(), 8, {"bundle_size": 2, "update_threshold_m": 0.45})
+    ops = [(c.op, c.frames) for c in trace]
+    assert ops[:3] == [("integrate", (0, 1)), ("integrate", (2, 3)), ("integrate", (4, 5))]
+    j = ops.index(("deintegrate", (0, 1)))
+    assert ops[j + 1] == ("integrate", (0, 1))
+    np.testing.assert_allclose(trace[j].poses, _moving_poses(2))  # the stale poses
+    assert np.allclose(trace[j + 1].poses[:, 1, 3], 0.5)  # the corrected ones
+    episodes = make_episodes(trace)
+    assert len(episodes) == 1
+    ep = episodes[0]
+    assert [c.op for c in ep] == ["integrate", "integrate", "deintegrate", "integrate"]
+    assert ep[0].frames != (0, 1) and ep[1].frames == (0, 1)
+    np.testing.assert_allclose(ep[1].poses, trace[j].poses)  # integrated with what is later de-integrated
+
+
+class _Cache:
+    """Frames of a camera facing a wall 2 m ahead (depth 2 everywhere)."""
+
+    def frame(self, index: int) -> TrainFrame:
+        k = np.array([[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]])
+        pose = np.eye(4)
+        return TrainFrame(np.zeros((8, 8, 3), np.uint8), np.full((8, 8), 2.0, np.float32), k, pose, index)
+
+
+class _Recorder:
+    """Stands in for the network: records the live GT it is given at every step."""
+
+    class cfg:
+        voxel_size = 0.1
+
+    def __init__(self) -> None:
+        self.gts = []
+
+    def new_state(self):
+        return None
+
+    def process_fragment(self, state, images, ks, poses, mode, gt):
+        pts = np.array([[0, 0, 1.95], [0, 0, 0.5]])
+        self.gts.append((mode, gt(2, pts)))
+
+        class R:
+            loss = torch.tensor(float(len(self.gts)), requires_grad=True)
+
+        return R()
+
+
+def test_each_step_is_supervised_with_the_live_gt_of_that_moment():
+    a, b = (0, 1), (2, 3)
+    calls = [Call("integrate", a, _moving_poses(2, 0.0)), Call("integrate", b, _moving_poses(2, 0.0)),
+             Call("deintegrate", a, _moving_poses(2, 0.0)), Call("deintegrate", b, _moving_poses(2, 0.0)),
+             Call("integrate", a, _moving_poses(2, 0.0))]
+    rec = _Recorder()
+    loss, figures = run_episode(rec, _Scene(_Cache(), calls), calls, max_depth=3.0)
+    modes = [m for m, _ in rec.gts]
+    assert modes == ["integrate", "integrate", "deintegrate", "deintegrate", "integrate"]
+    near_wall = [float(g[0]) for _, g in rec.gts]
+    # 5 cm in front of the wall while any frame is integrated (trunc 0.3 m); unobserved (1) once all are removed
+    assert near_wall == pytest.approx([0.05 / 0.3, 0.05 / 0.3, 0.05 / 0.3, 1.0, 0.05 / 0.3], rel=1e-5)
+    assert set(figures) == {"loss_new", "loss_deint", "loss_reint"}
+    assert figures["loss_reint"] == 5.0 and float(loss.detach()) == pytest.approx(3.0)
