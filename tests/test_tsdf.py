@@ -173,7 +173,7 @@ def test_running_average_matches_the_formula(frames):
     ijk, tsdf, weight = vol.voxels()
     ref0, valid0 = reference_dist(vol, ijk, d0, p0)
     assert valid0.all() and np.all(weight == 1.0)
-    np.testing.assert_allclose(tsdf, ref0, atol=1e-4)
+    np.testing.assert_allclose(tsdf, ref0, atol=1e-3)  # distances are stored in 1/1024 steps
     # every voxel near the surface that the frame sees is allocated (the band is covered)
     surf = vol.voxels()[0][np.abs(tsdf) < 0.99]
     assert surf.shape[0] > 200
@@ -185,7 +185,7 @@ def test_running_average_matches_the_formula(frames):
     both = weight == 3.0
     assert both.sum() > 100
     assert np.all(valid0[both] & valid1[both])
-    np.testing.assert_allclose(tsdf[both], (ref0[both] + 2 * ref1[both]) / 3, atol=1e-4)
+    np.testing.assert_allclose(tsdf[both], (ref0[both] + 2 * ref1[both]) / 3, atol=1e-3)
     # positive in front of the surface, negative behind
     centres = ijk * vol.voxel_size
     dist_to_sphere = np.linalg.norm(centres - SPHERE_C, axis=1) - SPHERE_R
@@ -310,3 +310,21 @@ def test_bad_inputs_say_what_was_expected(frames):
     with pytest.raises(ValueError, match="block_size"):
         TSDFVolume(block_size=3.5)
     assert vol.n_blocks == 0
+
+
+def test_weight_overflow_is_refused_and_changes_nothing():
+    from livepose.core.tsdf import _kernels
+
+    vol = TSDFVolume(voxel_size=0.05, block_size=4)
+    depth = np.full((6, 6), 1.0, np.float32)
+    k = np.array([[5.0, 0, 2.5], [0, 5.0, 2.5], [0, 0, 1]])
+    per_frame = 1024 * _kernels.WEIGHT_SCALE
+    fits = _kernels.MAX_WEIGHT_Q // per_frame
+    for _ in range(fits):
+        vol.integrate(depth, k, np.eye(4), weight=1024)
+    before = vol.state_dict()
+    with pytest.raises(ValueError, match="maximum accumulated weight"):
+        vol.integrate(depth, k, np.eye(4), weight=1024)
+    after = vol.state_dict()
+    for key in ("block_coords", "tsdf_sum", "weight_sum"):
+        np.testing.assert_array_equal(before[key], after[key])

@@ -1,7 +1,8 @@
 """numba kernels of the TSDF engine (compiled once, cached on disk with ``cache=True``).
 
-Why integers: a voxel stores the *sums* ``sum(w_q * d_q)`` (int64) and ``sum(w_q)``
-(int32) of quantised weights ``w_q`` and quantised distances ``d_q``. Integer addition
+Why integers: a voxel stores the *sums* ``sum(w_q * d_q)`` and ``sum(w_q)`` (int32, and
+``sum(w_q * rgb)`` for colour) of quantised weights ``w_q`` and quantised distances
+``d_q``: 8 bytes per voxel (20 with colour), the same as a float32 TSDF. Integer addition
 is associative, so de-integrating a frame (adding the same terms with the opposite
 sign) leaves exactly the state that fusing the remaining frames alone gives, in any
 order. The running average tsdf' = (tsdf*W + w*d) / (W + w) is the read-out
@@ -24,9 +25,12 @@ import numpy as np
 from numba import njit
 
 #: one unit of distance in the stored sums is 1/DIST_SCALE of the truncation distance
-DIST_SCALE = 1 << 15
+#: (about 1e-3: 0.06 mm at 2 cm voxels, far below sensor noise)
+DIST_SCALE = 1 << 10
 #: one unit of weight in the stored sums is 1/WEIGHT_SCALE
-WEIGHT_SCALE = 1 << 8
+WEIGHT_SCALE = 1 << 4
+#: the int32 sums cannot overflow while a voxel's weight stays below this (131072 frames of weight 1)
+MAX_WEIGHT_Q = (2**31 - 1) // max(DIST_SCALE, 255)
 #: block coordinates are packed into one int64 key, 21 bits per axis, offset by KEY_OFFSET
 KEY_BITS = 21
 KEY_OFFSET = 1 << 20
@@ -110,33 +114,32 @@ def update_blocks(
     depth,
     color,
     use_color,
-    K,
-    world_to_cam,
+    projection,
     voxel_size,
     block_size,
     trunc,
     max_depth,
     weight_q,
 ):
-    """Add (``weight_q`` > 0) or remove (< 0) one frame in the blocks ``slots``.
+    """Add (``weight_q`` > 0) or remove (< 0) one frame in the blocks ``slots[start:stop]``.
 
-    For each voxel centre ``ijk * voxel_size``: project with rounding to the nearest
-    pixel, keep it when in the image, z > 0, 0 < d <= max_depth and d - z >= -trunc, and
-    add ``weight_q * round(min(1, (d - z) / trunc) * DIST_SCALE)`` to its tsdf sum and
-    ``weight_q`` to its weight sum (colour: ``weight_q * rgb``).
+    ``projection`` (3, 4) is K @ world-to-camera. For each voxel centre
+    ``ijk * voxel_size``: project, round to the nearest pixel, keep the voxel when it is
+    in the image, z > 0, 0 < d <= max_depth and d - z >= -trunc, then add
+    ``weight_q * round(min(1, (d - z) / trunc) * DIST_SCALE)`` to its tsdf sum,
+    ``weight_q`` to its weight sum and ``weight_q * rgb`` to its colour sums.
 
-    Processes ``slots[start:stop]`` (one chunk of the frame's blocks) and writes per slot into
-    ``stats`` (n, 3): voxels updated, voxels whose weight went negative, voxels with a
-    positive weight afterwards.
+    Writes per slot into ``stats`` (n, 4): voxels updated, voxels whose weight went
+    negative, voxels with a positive weight afterwards, voxels past MAX_WEIGHT_Q.
+    The int32 sums wrap like modular integers, so adding the same terms back restores
+    them exactly even after an overflow was flagged.
     """
     H, W = depth.shape
     n = slots.shape[0]
-    fx = K[0, 0]
-    fy = K[1, 1]
-    cx = K[0, 2]
-    cy = K[1, 2]
     inv_trunc = 1.0 / trunc
     B = block_size
+    P = projection
+    wq32 = np.int32(weight_q)
     for j in range(start, min(stop, n)):
         s = slots[j]
         ox = block_coords[s, 0] * B
@@ -144,27 +147,30 @@ def update_blocks(
         oz = block_coords[s, 2] * B
         updated = 0
         negative = 0
+        overflow = 0
         for lx in range(B):
             X = (ox + lx) * voxel_size
             for ly in range(B):
                 Y = (oy + ly) * voxel_size
-                # the part of the camera coordinates that is constant along z
-                bx = world_to_cam[0, 0] * X + world_to_cam[0, 1] * Y + world_to_cam[0, 3]
-                by = world_to_cam[1, 0] * X + world_to_cam[1, 1] * Y + world_to_cam[1, 3]
-                bz = world_to_cam[2, 0] * X + world_to_cam[2, 1] * Y + world_to_cam[2, 3]
+                # the parts of the projection that are constant along z
+                cu = P[0, 0] * X + P[0, 1] * Y + P[0, 3]
+                cv = P[1, 0] * X + P[1, 1] * Y + P[1, 3]
+                cz = P[2, 0] * X + P[2, 1] * Y + P[2, 3]
+                row = (lx * B + ly) * B
                 for lz in range(B):
                     Z = (oz + lz) * voxel_size
-                    z = bz + world_to_cam[2, 2] * Z
+                    z = cz + P[2, 2] * Z
                     if z <= 0.0:
                         continue
-                    xc = bx + world_to_cam[0, 2] * Z
-                    px = np.int64(np.floor(fx * xc / z + cx + 0.5))
-                    if px < 0 or px >= W:
+                    inv_z = 1.0 / z
+                    u = (cu + P[0, 2] * Z) * inv_z + 0.5
+                    if not (u >= 0.0 and u < W):
                         continue
-                    yc = by + world_to_cam[1, 2] * Z
-                    py = np.int64(np.floor(fy * yc / z + cy + 0.5))
-                    if py < 0 or py >= H:
+                    v = (cv + P[1, 2] * Z) * inv_z + 0.5
+                    if not (v >= 0.0 and v < H):
                         continue
+                    px = np.int64(u)  # u >= 0: truncation is floor
+                    py = np.int64(v)
                     d = depth[py, px]
                     if not (d > 0.0) or d > max_depth:
                         continue
@@ -174,16 +180,19 @@ def update_blocks(
                     dist = diff * inv_trunc
                     if dist > 1.0:
                         dist = 1.0
-                    dq = np.int64(np.floor(dist * DIST_SCALE + 0.5))
-                    idx = (lx * B + ly) * B + lz
-                    tsdf_sum[s, idx] += weight_q * dq
-                    w_new = weight_sum[s, idx] + weight_q
+                    dq = np.int32(np.floor(dist * DIST_SCALE + 0.5))
+                    idx = row + lz
+                    tsdf_sum[s, idx] += wq32 * dq
+                    w_new = weight_sum[s, idx] + wq32
                     weight_sum[s, idx] = w_new
                     if w_new < 0:
                         negative += 1
+                    elif w_new > MAX_WEIGHT_Q:
+                        overflow += 1
                     if use_color:
-                        for ch in range(3):
-                            color_sum[s, idx, ch] += weight_q * np.int64(color[py, px, ch])
+                        color_sum[s, idx, 0] += wq32 * np.int32(color[py, px, 0])
+                        color_sum[s, idx, 1] += wq32 * np.int32(color[py, px, 1])
+                        color_sum[s, idx, 2] += wq32 * np.int32(color[py, px, 2])
                     updated += 1
         alive = 0
         for idx in range(B * B * B):
@@ -192,6 +201,7 @@ def update_blocks(
         stats[j, 0] = updated
         stats[j, 1] = negative
         stats[j, 2] = alive
+        stats[j, 3] = overflow
 
 
 @njit(cache=True, nogil=True)

@@ -125,8 +125,9 @@ class TSDFVolume:
         block_size: voxels per block edge.
         color: also average an RGB colour per voxel (mesh vertex colours).
 
-    Weights are stored in units of 1/256: a weight is rounded to that grid, and the
-    same weight must be given to :meth:`deintegrate` as to :meth:`integrate`.
+    Weights are stored in units of 1/16: a weight is rounded to that grid, and the
+    same weight must be given to :meth:`deintegrate` as to :meth:`integrate`. A voxel's
+    accumulated weight may reach 131072 (frames of weight 1); beyond, integrate raises.
     """
 
     def __init__(
@@ -181,9 +182,9 @@ class TSDFVolume:
         m = self.block_size**3
         self._index: dict[int, int] = {}
         self._coords = np.zeros((capacity, 3), dtype=np.int64)
-        self._tsdf_sum = np.zeros((capacity, m), dtype=np.int64)
+        self._tsdf_sum = np.zeros((capacity, m), dtype=np.int32)
         self._weight_sum = np.zeros((capacity, m), dtype=np.int32)
-        self._color_sum = np.zeros((capacity, m, 3), dtype=np.int64) if self.color else None
+        self._color_sum = np.zeros((capacity, m, 3), dtype=np.int32) if self.color else None
         self._free: list[int] = list(range(capacity - 1, -1, -1))
 
     def _grow(self, needed: int) -> None:
@@ -228,8 +229,8 @@ class TSDFVolume:
         if not (math.isfinite(weight) and weight > 0):
             raise ValueError(f"weight: expected a positive number, got {weight!r}")
         wq = int(round(weight * K_.WEIGHT_SCALE))
-        if not 1 <= wq <= (1 << 20):
-            raise ValueError(f"weight: expected a value in [{1 / K_.WEIGHT_SCALE}, {1 << 12}], got {weight!r}")
+        if not 1 <= wq <= 1024 * K_.WEIGHT_SCALE:
+            raise ValueError(f"weight: expected a value in [{1 / K_.WEIGHT_SCALE}, 1024], got {weight!r}")
         if color is not None and self.color:
             c = np.asarray(color)
             if c.shape != d.shape + (3,) or c.dtype != np.uint8:
@@ -255,15 +256,15 @@ class TSDFVolume:
         return np.unique(keys)
 
     def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
-        world_to_cam = np.ascontiguousarray(np.linalg.inv(pose))
-        color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int64)
+        projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
+        color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int32)
         use_color = self._color_sum is not None and c.shape[0] > 1
-        stats = np.zeros((slots.shape[0], 3), dtype=np.int64)
+        stats = np.zeros((slots.shape[0], 4), dtype=np.int64)
 
         def job(start: int, stop: int) -> None:
             K_.update_blocks(
                 stats, start, stop, slots, self._coords, self._tsdf_sum, self._weight_sum, color_sum, d, c,
-                use_color, k, world_to_cam, self.voxel_size, self.block_size, self.trunc, self.max_depth, wq,
+                use_color, projection, self.voxel_size, self.block_size, self.trunc, self.max_depth, wq,
             )
 
         _run_chunked(job, slots.shape[0])
@@ -276,7 +277,7 @@ class TSDFVolume:
             depth: (H, W) float32 metres, 0 = invalid; uint16 is divided by ``depth_scale``.
             intrinsics: (3, 3) pinhole matrix of the depth map.
             pose: (4, 4) camera-to-world (metres, OpenCV axes).
-            weight: the frame's weight (stored in units of 1/256).
+            weight: the frame's weight (stored in units of 1/16).
             color: optional (H, W, 3) uint8 RGB aligned with the depth (used when ``color=True``).
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
@@ -297,8 +298,19 @@ class TSDFVolume:
             for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
                 index[key] = slot
         stats = self._run(slots, d, k, p, c, wq)
+        if stats[:, 3].any():
+            self._run(slots, d, k, p, c, -wq)  # modular integer sums: this restores the state exactly
+            self._release_empty(key_list, slots, new)
+            raise ValueError(
+                f"integrate: {int(stats[:, 3].sum())} voxels would pass the maximum accumulated weight "
+                f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
+            )
         # new blocks that no voxel centre of this frame landed in are not kept
-        empty_new = new[stats[new, 2] == 0]
+        self._release_empty(key_list, slots, new, stats)
+
+    def _release_empty(self, key_list: list[int], slots: np.ndarray, new: np.ndarray, stats=None) -> None:
+        """Free the newly allocated blocks ``new`` that hold no observed voxel (all when stats is None)."""
+        empty_new = new if stats is None else new[stats[new, 2] == 0]
         if empty_new.size:
             self._release([key_list[i] for i in empty_new.tolist()], slots[empty_new])
 
@@ -461,9 +473,9 @@ class TSDFVolume:
         coords = np.asarray(need("block_coords"), dtype=np.int64)
         m = self.block_size**3
         n = coords.shape[0] if coords.ndim == 2 else -1
-        arrays = {"tsdf_sum": (np.int64, (n, m)), "weight_sum": (np.int32, (n, m))}
+        arrays = {"tsdf_sum": (np.int32, (n, m)), "weight_sum": (np.int32, (n, m))}
         if self.color:
-            arrays["color_sum"] = (np.int64, (n, m, 3))
+            arrays["color_sum"] = (np.int32, (n, m, 3))
         if coords.ndim != 2 or coords.shape[1] != 3:
             raise DataFormatError(f"{source}: field 'block_coords' must be (N, 3), got {tuple(coords.shape)}")
         got = {}
