@@ -328,3 +328,35 @@ def test_weight_overflow_is_refused_and_changes_nothing():
     after = vol.state_dict()
     for key in ("block_coords", "tsdf_sum", "weight_sum"):
         np.testing.assert_array_equal(before[key], after[key])
+
+
+@pytest.mark.shared
+def test_exactness_on_the_hololens_sample(hololens_dir):
+    """Real depth: 20 frames fused, 8 of them removed in random order == the other 12 fused."""
+    from omegaconf import OmegaConf
+
+    from livepose.core.datasets import open_dataset
+
+    ds = open_dataset(OmegaConf.create({"name": "dvmvs", "root": str(hololens_dir)}))
+    frames = [ds.frame(i) for i in range(0, 200, 10)]
+    rng = np.random.default_rng(7)
+    removed = set(rng.choice(len(frames), size=8, replace=False).tolist())
+
+    def fused(indices):
+        vol = TSDFVolume(voxel_size=0.04, trunc_voxels=3, max_depth=3.0, color=True)
+        for i in indices:
+            f = frames[i]
+            vol.integrate(f.depth, f.intrinsics, f.gt_pose, color=f.image)
+        return vol
+
+    vol = fused(range(len(frames)))
+    for i in rng.permutation(sorted(removed)).tolist():
+        f = frames[i]
+        vol.deintegrate(f.depth, f.intrinsics, f.gt_pose, color=f.image)
+    rest = fused([i for i in range(len(frames)) if i not in removed])
+    assert rest.n_blocks > 100
+    assert_same_volume(vol, rest)
+    a, b = vol.state_dict(), rest.state_dict()
+    for key in ("tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert len(vol.extract_mesh().faces) > 1000

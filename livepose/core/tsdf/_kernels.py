@@ -220,3 +220,50 @@ def read_tsdf(slots, tsdf_sum, weight_sum):
                 tsdf[j, i] = np.float32(tsdf_sum[s, i] / (w * np.float64(DIST_SCALE)))
                 observed[j, i] = True
     return tsdf, observed
+
+
+@njit(cache=True, nogil=True)
+def dense_chunk(rows, places, tsdf_blocks, observed_blocks, block_size, chunk):
+    """One chunk made dense for marching cubes.
+
+    ``rows`` index blocks in ``tsdf_blocks`` / ``observed_blocks`` (n, B, B, B); ``places``
+    (n, 3) are their block offsets inside the chunk (0..chunk; offset ``chunk`` is the
+    neighbour layer beyond the +x/+y/+z faces). Returns the (N, N, N) tsdf (1 where
+    unobserved), the mask scikit-image wants (``mask[o + 1]`` = all 8 corners of the
+    cube at ``o`` observed) and whether a masked cube has a sign change.
+    """
+    B = block_size
+    n = chunk * B + 1
+    tsdf = np.ones((n, n, n), dtype=np.float32)
+    obs = np.zeros((n, n, n), dtype=np.bool_)
+    for r in range(rows.shape[0]):
+        row = rows[r]
+        sa = places[r, 0] * B
+        sb = places[r, 1] * B
+        sc = places[r, 2] * B
+        for a in range(min(B, n - sa)):
+            for b in range(min(B, n - sb)):
+                for c in range(min(B, n - sc)):
+                    tsdf[sa + a, sb + b, sc + c] = tsdf_blocks[row, a, b, c]
+                    obs[sa + a, sb + b, sc + c] = observed_blocks[row, a, b, c]
+    mask = np.zeros((n, n, n), dtype=np.bool_)
+    crossing = False
+    for a in range(n - 1):
+        for b in range(n - 1):
+            for c in range(n - 1):
+                ok = True
+                lo = np.float32(1.0)
+                hi = np.float32(-1.0)
+                for da in range(2):
+                    for db in range(2):
+                        for dc in range(2):
+                            if not obs[a + da, b + db, c + dc]:
+                                ok = False
+                            v = tsdf[a + da, b + db, c + dc]
+                            lo = min(lo, v)
+                            hi = max(hi, v)
+                if ok:
+                    mask[a + 1, b + 1, c + 1] = True
+                    if lo < 0.0 and hi >= 0.0:
+                        crossing = True
+    return tsdf, mask, crossing

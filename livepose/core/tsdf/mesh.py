@@ -19,11 +19,60 @@ from livepose.core.tsdf import _kernels as K_
 CHUNK = 4  # blocks per chunk edge
 
 
-def _empty_mesh(color: bool):
+def _empty_mesh():
     import trimesh
 
-    mesh = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
-    return mesh
+    return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+
+
+def _chunk_members(coords: np.ndarray, chunk: int):
+    """For every chunk: the blocks it needs (its own, and the +1 neighbour layers).
+
+    Returns (chunk ids (C, 3), start offsets (C + 1,), rows (M,), places (M, 3)); the
+    members of chunk i are rows[start[i]:start[i + 1]].
+    """
+    own = np.floor_divide(coords, chunk)
+    place = coords - own * chunk
+    ids, rows, places = [own], [np.arange(coords.shape[0])], [place]
+    for e in [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)][1:]:
+        e = np.asarray(e)
+        # a block at place 0 along the axes of e is the neighbour layer of the chunk below
+        sel = np.all((place == 0) | (e == 0), axis=1)
+        ids.append(own[sel] - e)
+        rows.append(np.flatnonzero(sel))
+        places.append(place[sel] + e * chunk)
+    ids, rows, places = np.concatenate(ids), np.concatenate(rows), np.concatenate(places)
+    keys = K_.pack_keys(ids)
+    order = np.argsort(keys, kind="stable")
+    keys, ids, rows, places = keys[order], ids[order], rows[order], places[order]
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    start = np.r_[first, keys.shape[0]]
+    return ids[first], start, rows, places
+
+
+def _vertex_colors(volume, keys: np.ndarray, slots: np.ndarray, vertices_vox: np.ndarray) -> np.ndarray:
+    """RGBA uint8 per vertex: linear between the two observed voxels of its grid edge."""
+    B = volume.block_size
+    lo = np.floor(vertices_vox + 1e-6).astype(np.int64)
+    t = vertices_vox - lo
+    axis = np.argmax(t, axis=1)
+    frac = t[np.arange(t.shape[0]), axis]
+    hi = lo.copy()
+    hi[np.arange(t.shape[0]), axis] += (frac > 1e-6).astype(np.int64)
+
+    def rgb_at(ijk: np.ndarray) -> np.ndarray:
+        blocks = np.floor_divide(ijk, B)
+        local = ijk - blocks * B
+        row = np.searchsorted(keys, K_.pack_keys(blocks))
+        row = np.minimum(row, keys.shape[0] - 1)
+        slot = slots[row]
+        idx = (local[:, 0] * B + local[:, 1]) * B + local[:, 2]
+        w = np.maximum(volume._weight_sum[slot, idx].astype(np.float64), 1.0)
+        return volume._color_sum[slot, idx].astype(np.float64) / w[:, None]
+
+    rgb = rgb_at(lo) * (1.0 - frac)[:, None] + rgb_at(hi) * frac[:, None]
+    rgb8 = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    return np.concatenate([rgb8, np.full((rgb8.shape[0], 1), 255, np.uint8)], 1)
 
 
 def extract_mesh(volume, chunk: int = CHUNK):
@@ -33,90 +82,41 @@ def extract_mesh(volume, chunk: int = CHUNK):
     Vertex colours (RGBA uint8) when the volume has colour.
     """
     import trimesh
-    from scipy.ndimage import map_coordinates
     from skimage.measure import marching_cubes
 
     keys, slots = volume._sorted_slots()
     if slots.size == 0:
-        return _empty_mesh(volume.color)
+        return _empty_mesh()
     B = volume.block_size
     tsdf_all, observed_all = K_.read_tsdf(slots, volume._tsdf_sum, volume._weight_sum)
     tsdf_all = tsdf_all.reshape(-1, B, B, B)
     observed_all = observed_all.reshape(-1, B, B, B)
-    rgb_all = None
-    if volume._color_sum is not None:
-        w = volume._weight_sum[slots].astype(np.float32)
-        rgb_all = volume._color_sum[slots].astype(np.float32) / np.maximum(w, 1.0)[..., None]
-        rgb_all = rgb_all.reshape(-1, B, B, B, 3)
+    chunk_ids, start, rows, places = _chunk_members(volume._coords[slots], chunk)
 
-    coords = volume._coords[slots]
-    row_of = {k: i for i, k in enumerate(keys.tolist())}
-    chunk_ids = np.floor_divide(coords, chunk)
-    chunks = np.unique(chunk_ids, axis=0)
-    n = chunk * B + 1  # dense samples per axis: own blocks plus one neighbour layer
-
-    all_v, all_f, all_c = [], [], []
+    all_v, all_f = [], []
     n_vertices = 0
-    offsets = np.array([(a, b, c) for a in range(chunk + 1) for b in range(chunk + 1) for c in range(chunk + 1)])
-    for cid in chunks:
-        base_block = cid * chunk
-        rows, places = [], []
-        for off, key in zip(offsets.tolist(), K_.pack_keys(base_block + offsets).tolist()):
-            r = row_of.get(key)
-            if r is not None:
-                rows.append(r)
-                places.append(off)
-        # cubes need an observed voxel in the chunk's own blocks to exist at all
-        if not any(max(p) < chunk for p in places):
+    for i in range(chunk_ids.shape[0]):
+        a, b = start[i], start[i + 1]
+        if not np.any(np.all(places[a:b] < chunk, axis=1)):
+            continue  # only neighbour layers: no cube of this chunk has all corners
+        tsdf, mask, crossing = K_.dense_chunk(rows[a:b], places[a:b], tsdf_all, observed_all, B, chunk)
+        if not crossing:
             continue
-        tsdf = np.ones((n, n, n), dtype=np.float32)
-        obs = np.zeros((n, n, n), dtype=bool)
-        rgb = np.zeros((n, n, n, 3), dtype=np.float32) if rgb_all is not None else None
-        for r, (a, b, c) in zip(rows, places):
-            sa, sb, sc = a * B, b * B, c * B
-            ea, eb, ec = min(sa + B, n), min(sb + B, n), min(sc + B, n)
-            tsdf[sa:ea, sb:eb, sc:ec] = tsdf_all[r, : ea - sa, : eb - sb, : ec - sc]
-            obs[sa:ea, sb:eb, sc:ec] = observed_all[r, : ea - sa, : eb - sb, : ec - sc]
-            if rgb is not None:
-                rgb[sa:ea, sb:eb, sc:ec] = rgb_all[r, : ea - sa, : eb - sb, : ec - sc]
-        cube_ok = (
-            obs[:-1, :-1, :-1] & obs[1:, :-1, :-1] & obs[:-1, 1:, :-1] & obs[:-1, :-1, 1:]
-            & obs[1:, 1:, :-1] & obs[1:, :-1, 1:] & obs[:-1, 1:, 1:] & obs[1:, 1:, 1:]
-        )
-        if not cube_ok.any():
-            continue
-        corner_used = np.zeros_like(obs)
-        for da in (0, 1):
-            for db in (0, 1):
-                for dc in (0, 1):
-                    corner_used[da : n - 1 + da, db : n - 1 + db, dc : n - 1 + dc] |= cube_ok
-        vals = tsdf[corner_used]
-        if not (vals.min() < 0.0 < vals.max()):
-            continue
-        # scikit-image meshes the cube with origin o when mask[o + (1, 1, 1)] is set
-        mask = np.zeros_like(obs)
-        mask[1:, 1:, 1:] = cube_ok
         try:
             verts, faces, _, _ = marching_cubes(tsdf, level=0.0, mask=mask, allow_degenerate=False)
         except (ValueError, RuntimeError):  # no crossing inside the masked cubes
             continue
         if faces.shape[0] == 0:
             continue
-        if rgb is not None:
-            col = np.stack([map_coordinates(rgb[..., ch], verts.T, order=1, mode="nearest") for ch in range(3)], 1)
-            all_c.append(col)
-        all_v.append((verts + base_block * B) * volume.voxel_size)
+        all_v.append(verts.astype(np.float64) + chunk_ids[i] * chunk * B)
         all_f.append(faces + n_vertices)
         n_vertices += verts.shape[0]
 
     if not all_v:
-        return _empty_mesh(volume.color)
-    vertices = np.concatenate(all_v).astype(np.float64)
+        return _empty_mesh()
+    vertices_vox = np.concatenate(all_v)
     faces = np.concatenate(all_f).astype(np.int64)
-    colors = None
-    if all_c:
-        rgb8 = np.clip(np.rint(np.concatenate(all_c)), 0, 255).astype(np.uint8)
-        colors = np.concatenate([rgb8, np.full((rgb8.shape[0], 1), 255, np.uint8)], 1)
-    mesh = trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False)
+    colors = _vertex_colors(volume, keys, slots, vertices_vox) if volume._color_sum is not None else None
+    mesh = trimesh.Trimesh(vertices_vox * volume.voxel_size, faces, vertex_colors=colors, process=False)
     mesh.merge_vertices()  # vertices on chunk faces were made by both chunks
     return mesh
