@@ -134,3 +134,14 @@ def test_bad_point_arrays_are_rejected_naming_the_side(bad):
 def test_nonpositive_threshold_is_rejected():
     with pytest.raises(ValueError, match="threshold"):
         mesh_metrics(_pts((0, 0, 0)), _pts((0, 0, 0)), threshold=0)
+
+
+def test_the_bounded_search_gives_exact_distances():
+    from livepose.core.evaluation.metrics import nn_distances
+
+    rng = np.random.default_rng(1)
+    target = rng.uniform(0, 1, size=(400, 3))
+    source = np.vstack([target[:200] + 0.01, rng.uniform(3, 4, size=(50, 3))])  # near and far points
+    exact = nn_distances(source, target)
+    assert np.array_equal(nn_distances(source, target, bound=0.05), exact)
+    assert exact.max() > 1.0

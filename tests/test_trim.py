@@ -119,7 +119,7 @@ def test_incremental_trim_equals_trimming_from_scratch_at_every_step():
         want = ref.trim(mesh, cams)
         assert np.array_equal(got.faces, want.faces) and np.allclose(got.vertices, want.vertices, atol=1e-6)
         if n == 2:
-            assert inc.last_timing["n_refused"] == 0
+            assert inc.last_timing["n_refused"] == 0 and inc.last_timing["n_rendered"] == 0
         if n == 4:
             assert inc.last_timing["n_refused"] >= 1
     a = inc._volume.voxels()
@@ -127,3 +127,28 @@ def test_incremental_trim_equals_trimming_from_scratch_at_every_step():
     fresh.update(room, dict(zip([0, 1, 3, 4, 5, 6, 7], _cameras(fresh, poses[[0, 1, 3, 4, 5, 6, 7]]))))
     b = fresh._volume.voxels()
     assert all(np.array_equal(x, y) for x, y in zip(a, b))  # exactly the same volume
+
+
+def test_views_that_cannot_see_a_change_are_not_rendered_again():
+    from livepose.core.evaluation.trim import changed_boxes, view_sees_boxes
+
+    room = room_mesh()
+    far = _box((1.6, 0.9, -1.8), 0.3)  # behind every camera of the trajectory
+    poses = trajectory(6)
+    trimmer = MeshTrimmer(scale=0.5)
+    views = dict(enumerate(_cameras(trimmer, poses)))
+    trimmer.update(room, views)
+    assert trimmer.last_timing["n_rendered"] == 6
+    both = trimesh.util.concatenate([room, far])
+    boxes = changed_boxes(room, both)
+    assert len(boxes) >= 1 and np.all(boxes[:, 0] >= far.bounds[0] - 1e-6) and np.all(boxes[:, 1] <= far.bounds[1] + 1e-6)
+    assert not any(view_sees_boxes(K, P, hw, boxes, 3.0) for K, P, hw in views.values())
+    got = trimmer.update(both, views)
+    assert trimmer.last_timing["n_rendered"] == 0
+    assert np.array_equal(got.faces, MeshTrimmer(scale=0.5).trim(both, list(views.values())).faces)
+    # a box in front of the cameras is seen: those views are rendered again
+    front = trimesh.util.concatenate([room, _box((0.0, 0.5, 1.0), 0.3)])
+    trimmer.update(front, views)
+    assert trimmer.last_timing["n_rendered"] >= 1
+    assert not view_sees_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 3.5], [0.1, 0.1, 3.6]]]), 3.0)  # beyond max depth
+    assert view_sees_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 1.5], [0.1, 0.1, 1.6]]]), 3.0)

@@ -17,5 +17,5 @@ trim_scale: 0.25       # render resolution relative to the frames (0.25 of 540x3
 # metrics
 threshold: 0.05        # metres: precision / recall distance
 downsample: 0.02       # metres: voxel downsampling of both vertex sets (0 = none)
-workers: -1            # KD-tree query threads (-1 = all cores)
+workers: 1             # KD-tree query threads (-1 = all cores)
 depth_cache_mb: 512    # GT depths kept in memory for re-integration

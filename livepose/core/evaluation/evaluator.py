@@ -35,7 +35,7 @@ class EvalConfig:
     trim_scale: float = 0.25
     threshold: float = 0.05
     downsample: float = 0.02
-    workers: int = -1
+    workers: int = 1
     depth_cache_mb: float = 512.0
 
 
@@ -137,15 +137,18 @@ class OnlineEvaluator:
                 frames 0..t at time t; non-finite rows are lost frames and are skipped.
         Returns:
             ``{t, acc, comp, chamfer, prec, recall, fscore, n_pred_points, n_gt_points,
-            eval_ms, gt_ms, trim_ms, metrics_ms, n_views}`` (also appended to
-            :attr:`rows`), or None when ``eval.enabled`` is false.
+            eval_ms}`` plus a timing breakdown (gt_ms = gt_fuse_ms + gt_mesh_ms, trim_ms,
+            metrics_ms, trim_cull/render/fuse/mesh_ms) and counts (n_views, gt_refused,
+            trim_rendered, trim_refused: frames rendered / re-fused this time); also appended to :attr:`rows`.
+            None when ``eval.enabled`` is false.
         """
         if not self.enabled:
             return None
         start = time.perf_counter()
         t = int(t)
         poses = self._check_poses(t, poses)
-        self.live_gt.update(t, poses)
+        gt_update = self.live_gt.update(t, poses)
+        t_upd = time.perf_counter()
         gt = self.live_gt.mesh()
         t_gt = time.perf_counter()
         views = sorted(self.live_gt.integrated)  # selected frames up to t with a valid pose
@@ -170,7 +173,20 @@ class OnlineEvaluator:
             trim_ms=1000 * (t_trim - t_gt),
             metrics_ms=1000 * (end - t_trim),
             n_views=len(views),
+            gt_fuse_ms=gt_update["ms"],
+            gt_mesh_ms=1000 * (t_gt - t_upd),
+            gt_refused=gt_update["n_new"] + gt_update["n_moved"] + gt_update["n_lost"],
         )
+        if self.trimmer is not None:
+            tt = self.trimmer.last_timing
+            row.update(
+                trim_cull_ms=tt["cull_ms"],
+                trim_render_ms=tt["render_ms"],
+                trim_fuse_ms=tt["fuse_ms"],
+                trim_mesh_ms=tt["mesh_ms"],
+                trim_rendered=tt["n_rendered"],
+                trim_refused=tt["n_refused"],
+            )
         self.rows.append(row)
         return row
 

@@ -79,13 +79,25 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return out
 
 
-def nn_distances(source: np.ndarray, target: np.ndarray, workers: int = -1) -> np.ndarray:
-    """(N,) Euclidean distance from each of ``source`` (N, 3) to its nearest ``target`` point."""
+def nn_distances(source: np.ndarray, target: np.ndarray, workers: int = -1, bound: float = 0.0) -> np.ndarray:
+    """(N,) Euclidean distance from each of ``source`` (N, 3) to its nearest ``target`` point.
+
+    Exact. With ``bound > 0`` the tree is first searched only within ``bound`` (much
+    faster when most points are close, as for two surfaces of one scene), then the
+    points with no neighbour that close are searched again without a bound.
+    """
     if len(source) == 0:
         return np.zeros((0,), dtype=np.float64)
     if len(target) == 0:
         return np.full((len(source),), np.inf)
-    dist, _ = cKDTree(target).query(source, k=1, workers=workers)
+    tree = cKDTree(target)
+    if bound > 0:
+        dist, _ = tree.query(source, k=1, workers=workers, distance_upper_bound=bound)
+        far = ~np.isfinite(dist)
+        if far.any():
+            dist[far], _ = tree.query(source[far], k=1, workers=workers)
+    else:
+        dist, _ = tree.query(source, k=1, workers=workers)
     return np.asarray(dist, dtype=np.float64)
 
 
@@ -98,7 +110,7 @@ def mesh_metrics(
     gt: PointsLike,
     threshold: float = 0.05,
     downsample: float = 0.02,
-    workers: int = -1,
+    workers: int = 1,
     with_counts: bool = False,
 ) -> dict[str, float]:
     """Accuracy, completeness, Chamfer, precision, recall, F-score of ``pred`` against ``gt``.
@@ -109,7 +121,8 @@ def mesh_metrics(
         threshold: distance (m) under which a point counts as correct (prec / recall).
         downsample: voxel size (m) of :func:`voxel_downsample` applied to both sets;
             0 disables it.
-        workers: cKDTree query threads (-1 = all cores).
+        workers: cKDTree query threads (-1 = all cores; 1 by default, as the machines
+            this runs on are shared).
         with_counts: also return ``n_pred_points`` and ``n_gt_points`` (after downsampling).
 
     Empty inputs (defined, never NaN):
@@ -131,8 +144,9 @@ def mesh_metrics(
         e = float(EMPTY_DISTANCE_M)
         out = dict(acc=e, comp=e, chamfer=e, prec=0.0, recall=0.0, fscore=0.0)
     else:
-        d_acc = nn_distances(p, g, workers)
-        d_comp = nn_distances(g, p, workers)
+        bound = 2.0 * threshold  # a search radius only: the distances are exact
+        d_acc = nn_distances(p, g, workers, bound)
+        d_comp = nn_distances(g, p, workers, bound)
         acc = float(d_acc.mean())
         comp = float(d_comp.mean())
         prec = float((d_acc < threshold).mean())

@@ -101,6 +101,102 @@ def render_depths(mesh: Any, cameras: Sequence[Camera]) -> list[np.ndarray]:
     return list(iter_depths(mesh, cameras))
 
 
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    x = x ^ (x >> np.uint64(30))
+    x = x * _M1
+    x = x ^ (x >> np.uint64(27))
+    x = x * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def triangle_keys(mesh: Any) -> np.ndarray:
+    """(F,) uint64 hash of each triangle's three float32 vertex positions (order-free).
+
+    Two meshes share a triangle when it has the same corners, whatever the vertex and
+    face order; used to find the part of a predicted mesh that changed.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0:
+        return np.zeros(0, dtype=np.uint64)
+    bits = np.ascontiguousarray(mesh.vertices, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        vh = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+        fh = np.sort(vh[faces], axis=1)
+        return _mix(_mix(_mix(fh[:, 0]) ^ fh[:, 1]) ^ fh[:, 2])
+
+
+def _member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a),) bool: a[i] in b (sort + binary search; faster than np.isin here)."""
+    if len(b) == 0:
+        return np.zeros(len(a), dtype=bool)
+    sb = np.sort(b)
+    pos = np.minimum(np.searchsorted(sb, a), len(sb) - 1)
+    return sb[pos] == a
+
+
+def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np.ndarray] = None, new_keys: Optional[np.ndarray] = None) -> np.ndarray:
+    """(N, 2, 3) min/max corners of boxes that hold every triangle in one mesh but not the other.
+
+    Triangles are grouped by the ``cell_m`` cell of their first corner; each box bounds
+    all three corners of its group's triangles, so a view whose frustum misses every
+    box renders ``old`` and ``new`` identically. ``*_keys``: :func:`triangle_keys`
+    of the meshes when already known.
+    """
+    ka = triangle_keys(old) if old_keys is None else old_keys
+    kb = triangle_keys(new) if new_keys is None else new_keys
+    tris = []
+    for mesh, mine, other in ((old, ka, kb), (new, kb, ka)):
+        if len(mine) == 0:
+            continue
+        gone = ~_member(mine, other)
+        if gone.any():
+            tris.append(np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[gone]])
+    if not tris:
+        return np.zeros((0, 2, 3))
+    t = np.concatenate(tris)  # (T, 3, 3)
+    cell = np.floor(t[:, 0] / cell_m).astype(np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    group = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(group, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(group[order]) != 0])
+    lo = np.minimum.reduceat(t.min(axis=1)[order], starts, axis=0)
+    hi = np.maximum.reduceat(t.max(axis=1)[order], starts, axis=0)
+    return np.stack([lo, hi], axis=1)
+
+
+def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> bool:
+    """False only when no box can meet a ray of this view closer than ``max_depth``.
+
+    Conservative: a box is out when its 8 corners all lie beyond one plane of the
+    pyramid through the outermost pixel centres (1 pixel margin), behind the camera, or
+    deeper than ``max_depth`` (those depths are ignored by the fusion anyway).
+    """
+    if len(boxes) == 0:
+        return False
+    lo, hi = boxes[:, 0], boxes[:, 1]
+    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
+    world_to_cam = np.linalg.inv(pose)
+    c = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    h, w = hw
+    u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
+    v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
+    out = (
+        (z <= 0).all(1)
+        | (z > max_depth).all(1)
+        | (x < u0 * z).all(1)
+        | (x > u1 * z).all(1)
+        | (y < v0 * z).all(1)
+        | (y > v1 * z).all(1)
+    )
+    return bool((~out).any())
+
+
 class MeshTrimmer:
     """Render-and-refuse trimming with the evaluation's TSDF parameters.
 
@@ -122,6 +218,8 @@ class MeshTrimmer:
         #: view key -> (K, pose, rendered depth) currently fused in the incremental volume
         self._fused: dict[int, Camera_depth] = {}
         self._mesh = None
+        self._last_input = None  # the mesh of the last update (to find what changed)
+        self._last_keys: Optional[np.ndarray] = None
 
     def _new_volume(self) -> TSDFVolume:
         return TSDFVolume(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, max_depth=self.max_depth, color=False)
@@ -161,10 +259,11 @@ class MeshTrimmer:
     def update(self, mesh: Any, views: dict[int, Camera]):  # -> trimesh.Trimesh
         """Incremental :meth:`trim`: the same mesh, re-fusing only the views whose render changed.
 
-        Every view in ``views`` (key: frame index; cameras already scaled) is rendered
-        again, which is cheap; only a view whose render, intrinsics or pose differ from
-        what is fused is de-integrated (old depth, old pose) and re-integrated, and views
-        that left ``views`` are de-integrated. The core TSDF sums integers, so the
+        A view (key: frame index; camera already scaled) is rendered again only when it
+        is new, moved, or its frustum meets a triangle that appeared or disappeared since
+        the last call (:func:`changed_boxes`, :func:`view_sees_boxes`); it is re-fused
+        only when its render differs from what is fused (de-integrating the old depth
+        with the old pose); views that left ``views`` are de-integrated. The core TSDF sums integers, so the
         volume equals :meth:`trim`'s from-scratch fusion exactly (tests/test_trim.py);
         for the same reason nothing of it needs saving for a resume (:meth:`reset`).
         """
@@ -172,8 +271,22 @@ class MeshTrimmer:
         if self._volume is None:
             self._volume = self._new_volume()
         vol, fused = self._volume, self._fused
-        keys = sorted(views)
+        # views that must be rendered again: new ones, moved ones, and those whose
+        # frustum meets a triangle that appeared or disappeared since the last update
+        keys_now = triangle_keys(mesh)
+        boxes = None
+        if self._last_input is not None:
+            boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now)
+        keys = []
+        for k in sorted(views):
+            K, P, hw = views[k]
+            old = fused.get(k)
+            if old is None or boxes is None or not (np.array_equal(old[1], P) and np.array_equal(old[0], K) and old[2].shape == tuple(hw)):
+                keys.append(k)
+            elif view_sees_boxes(K, P, hw, boxes, self.max_depth):
+                keys.append(k)
         cams = [views[k] for k in keys]
+        c0 = time.perf_counter()
         render_s = fuse_s = 0.0
         n_refused = 0
         depths = iter_depths(mesh, cams, self.batch_rays)
@@ -192,6 +305,7 @@ class MeshTrimmer:
             fused[key] = (np.array(K, dtype=np.float64), np.array(P, dtype=np.float64), depth)
             n_refused += 1
             fuse_s += time.perf_counter() - r1
+        self._last_input, self._last_keys = mesh, keys_now
         f0 = time.perf_counter()
         for key in [k for k in fused if k not in views]:
             K, P, depth = fused.pop(key)
@@ -203,14 +317,16 @@ class MeshTrimmer:
         if n_refused or self._mesh is None:
             self._mesh = vol.extract_mesh()
         self.last_timing = {
+            "cull_ms": 1000 * (c0 - t0),
             "render_ms": 1000 * render_s,
             "fuse_ms": 1000 * fuse_s,
             "mesh_ms": 1000 * (time.perf_counter() - m0),
             "total_ms": 1000 * (time.perf_counter() - t0),
+            "n_rendered": len(keys),
             "n_refused": n_refused,
         }
         return self._mesh
 
     def reset(self) -> None:
         """Forget the incremental volume; the next :meth:`update` fuses every view."""
-        self._volume, self._fused, self._mesh = None, {}, None
+        self._volume, self._fused, self._mesh, self._last_input = None, {}, None, None
