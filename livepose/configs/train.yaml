@@ -34,6 +34,7 @@ data:
     - {name: synthetic, seed: 14}
   val_scenes:                   # held out: other seeds, and the real hololens sample
     - {name: synthetic, seed: 101}
+    - {name: synthetic, seed: 102}
     - {name: dvmvs, root: "${oc.env:LIVEPOSE_SHARED,../shared}/data/hololens-000", scene: hololens-000, depth_scale: 1000.0}
 
 hydra:

@@ -1,0 +1,280 @@
+"""DeepVideoMVS in livepose: per-keyframe learned depth fused into the core TSDF.
+
+F+ (new bundle): each keyframe goes through the DVMVS keyframe buffer; a keyframe the
+buffer accepts gets its depth from FusionNet (measurement frames from the buffer), and
+the depth is stored and fused into the TSDF with the bundle's pose. F- (update): the
+stored depths are fused with negative weight at the stale poses, which the TSDF engine
+inverts exactly; re-integration fuses them again at the new poses. Depth is computed
+once per keyframe (the paper's relaxed policy) unless ``recompute_depth_on_update`` is
+set, which re-runs the network with the new poses before re-integration (without
+recurrent state: the sequence it came from is gone).
+
+The depth store is shared by every reconstruction the parts make, so ``from_scratch``
+rebuilds also reuse the depths instead of running the network again.
+Poses are 4x4 camera-to-world (metres, OpenCV axes).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+import torch
+
+from livepose.core.config import get, to_plain
+from livepose.core.errors import ConfigError
+from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
+from livepose.core.tsdf import TSDFVolume
+
+from .keyframes import KeyframeDecision
+from .model import FusionNet, FusionNetWidths
+from .predictor import DepthPredictor, prepare_image
+from .weights import DEFAULT_WEIGHTS, load_checkpoint, load_official_weights
+
+__all__ = ["StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
+
+
+@dataclass
+class StoredDepth:
+    """A keyframe's predicted depth and what is needed to fuse it again."""
+
+    depth: Optional[np.ndarray]  # (h, w) float32 metres; None: the buffer gave no depth (first / too close)
+    intrinsics: np.ndarray  # (3, 3) at (h, w)
+    image: Optional[np.ndarray]  # (h, w, 3) uint8 (colour, and recomputation)
+    measurement_indices: list[int]
+    decision: int
+
+    def nbytes(self) -> int:
+        n = self.intrinsics.nbytes
+        n += 0 if self.depth is None else self.depth.nbytes
+        n += 0 if self.image is None else self.image.nbytes
+        return int(n)
+
+
+class DepthStore:
+    """Per-keyframe depths (by frame index), the online predictor, and the latest poses."""
+
+    def __init__(self, predictor: DepthPredictor, recompute_on_update: bool, keep_images: bool) -> None:
+        self.predictor = predictor
+        self.recompute_on_update = recompute_on_update
+        self.keep_images = keep_images
+        self.depths: dict[int, StoredDepth] = {}
+        self.latest_pose: dict[int, np.ndarray] = {}
+        self.source_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # index -> (image, K) for recomputation
+        self.predict_seconds = 0.0
+        self.predictions = 0
+
+    def nbytes(self) -> int:
+        total = sum(s.nbytes() for s in self.depths.values())
+        total += sum(im.nbytes + k.nbytes for im, k in self.source_frames.values())
+        return int(total + self.predictor.memory_bytes())
+
+    def depth_for(self, frame, pose: np.ndarray) -> StoredDepth:
+        """The stored depth of ``frame``; predicted now when the frame is new, or recomputed on update."""
+        index = int(frame.index)
+        stored = self.depths.get(index)
+        if stored is None:
+            t0 = time.perf_counter()
+            decision, pred = self.predictor.process(index, frame.image, frame.intrinsics, pose)
+            self.predict_seconds += time.perf_counter() - t0
+            if pred is not None:
+                self.predictions += 1
+                stored = StoredDepth(pred.depth, pred.intrinsics, pred.image, pred.measurement_indices, int(decision))
+            else:
+                _, k = prepare_image(frame.image, frame.intrinsics, self.predictor.size)
+                stored = StoredDepth(None, k, None, [], int(decision))
+            if self.keep_images:
+                self.source_frames[index] = (np.array(frame.image), np.asarray(frame.intrinsics, dtype=np.float64))
+            self.depths[index] = stored
+            return self._remember(index, pose, stored)
+        self.predictor.update_pose(index, pose)
+        if self.recompute_on_update and stored.depth is not None and stored.measurement_indices:
+            meas = []
+            for m in stored.measurement_indices:
+                if m in self.source_frames and m in self.latest_pose:
+                    im, k = self.source_frames[m]
+                    meas.append((im, k, self.latest_pose[m]))
+            if meas:
+                t0 = time.perf_counter()
+                depth, k = self.predictor.predict_once(frame.image, frame.intrinsics, pose, meas)
+                self.predict_seconds += time.perf_counter() - t0
+                self.predictions += 1
+                stored.depth, stored.intrinsics = depth, k
+        return self._remember(index, pose, stored)
+
+    def _remember(self, index: int, pose: np.ndarray, stored: StoredDepth) -> StoredDepth:
+        self.latest_pose[index] = np.asarray(pose, dtype=np.float64).copy()
+        return stored
+
+
+class DVMVSReconstruction(Reconstruction):
+    """The scene state: a TSDF volume, plus (shared) the per-keyframe depth store."""
+
+    def __init__(self, volume: TSDFVolume, store: DepthStore) -> None:
+        self.volume = volume
+        self.store = store
+
+    def extract_mesh(self):
+        return self.volume.extract_mesh()
+
+    def memory_bytes(self) -> int:
+        """TSDF bytes + stored per-keyframe depths (+ images) + the network's keyframe buffer and state."""
+        return int(self.volume.memory_bytes() + self.store.nbytes())
+
+    def state_dict(self) -> dict[str, Any]:
+        depths = {
+            int(i): {"depth": s.depth, "intrinsics": s.intrinsics, "image": s.image,
+                     "measurement_indices": list(s.measurement_indices), "decision": s.decision}
+            for i, s in self.store.depths.items()
+        }
+        p = self.store.predictor
+        buffer = [{"pose": e.pose, "index": e.item.index, "image": e.item.image} for e in p.buffer.buffer]
+        recurrent = None
+        if p.state is not None:
+            recurrent = {"hidden": p.state[0].numpy(), "cell": p.state[1].numpy(),
+                         "previous_depth": None if p.previous_depth is None else p.previous_depth.numpy(),
+                         "previous_pose": None if p.previous_pose is None else p.previous_pose.numpy()}
+        return {"volume": self.volume.state_dict(), "depths": depths,
+                "latest_pose": {int(k): v for k, v in self.store.latest_pose.items()},
+                "source_frames": {int(k): v for k, v in self.store.source_frames.items()},
+                "buffer": buffer, "lost_counter": p.buffer.lost_counter, "recurrent": recurrent}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        from .predictor import BufferedKeyframe
+
+        self.volume.load_state_dict(state["volume"], source="deepvideomvs state 'volume'")
+        s = self.store
+        s.depths = {int(i): StoredDepth(d["depth"], d["intrinsics"], d["image"], list(d["measurement_indices"]), int(d["decision"]))
+                    for i, d in state["depths"].items()}
+        s.latest_pose = {int(k): np.asarray(v) for k, v in state["latest_pose"].items()}
+        s.source_frames = {int(k): tuple(v) for k, v in state.get("source_frames", {}).items()}
+        p = s.predictor
+        p.buffer.clear()
+        for e in state["buffer"]:
+            p.buffer.buffer.append(_entry(e, p, BufferedKeyframe))
+        p.buffer.lost_counter = int(state.get("lost_counter", 0))
+        p.reset()
+        rec = state.get("recurrent")
+        if rec is not None:
+            p.state = (torch.as_tensor(rec["hidden"]), torch.as_tensor(rec["cell"]))
+            p.previous_depth = None if rec["previous_depth"] is None else torch.as_tensor(rec["previous_depth"])
+            p.previous_pose = None if rec["previous_pose"] is None else torch.as_tensor(rec["previous_pose"])
+
+
+def _entry(e: Mapping[str, Any], predictor: DepthPredictor, cls):
+    from .keyframes import _Entry
+
+    image = np.asarray(e["image"])
+    return _Entry(np.asarray(e["pose"], dtype=np.float64), cls(int(e["index"]), image, predictor.features_half(image)))
+
+
+class DVMVSIntegrator(Integrator):
+    """F+: predict (once) and fuse each keyframe's depth at its pose."""
+
+    def __init__(self, color: bool = True, weight: float = 1.0) -> None:
+        self.color = color
+        self.weight = weight
+
+    def integrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        rec: DVMVSReconstruction = reconstruction  # type: ignore[assignment]
+        for frame, pose in zip(bundle.frames, bundle.poses):
+            stored = rec.store.depth_for(frame, pose)
+            if stored.depth is not None:
+                rec.volume.integrate(stored.depth, stored.intrinsics, pose, weight=self.weight,
+                                     color=stored.image if self.color else None)
+
+
+class DVMVSDeintegrator(Deintegrator):
+    """F-: fuse the stored depths at the stale poses with negative weight (exact inverse)."""
+
+    def __init__(self, color: bool = True, weight: float = 1.0) -> None:
+        self.color = color
+        self.weight = weight
+
+    def deintegrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
+        rec: DVMVSReconstruction = reconstruction  # type: ignore[assignment]
+        for frame, pose in zip(bundle.frames, bundle.poses):
+            stored = rec.store.depths.get(int(frame.index))
+            if stored is None:
+                raise ConfigError(f"deepvideomvs: frame {frame.index} of bundle {bundle.bundle_id} was never integrated")
+            if stored.depth is not None:
+                rec.volume.deintegrate(stored.depth, stored.intrinsics, pose, weight=self.weight,
+                                       color=stored.image if self.color else None)
+
+
+def load_network(cfg: Mapping[str, Any]) -> tuple[FusionNet, tuple[int, int], str]:
+    """The FusionNet the ``method`` config asks for, its input (h, w), and where its weights came from.
+
+    ``weights_dir`` (five official files) wins over ``weights`` (a livepose checkpoint;
+    null = the shipped default).
+    """
+    weights_dir = get(cfg, "weights_dir", None)
+    size_cfg = get(cfg, "image_size", None)
+    if weights_dir:
+        net = FusionNet(FusionNetWidths.from_mapping(to_plain(get(cfg, "model", None)) or {}))
+        load_official_weights(net, Path(str(weights_dir)))
+        size = tuple(size_cfg) if size_cfg else (256, 320)
+        source = f"official weights {weights_dir}"
+    else:
+        path = Path(str(get(cfg, "weights", None) or DEFAULT_WEIGHTS))
+        net, meta = load_checkpoint(path)
+        size = tuple(size_cfg) if size_cfg else tuple(meta.get("image_size", (256, 320)))
+        source = str(path)
+    if len(size) != 2 or any(int(s) % 32 or int(s) <= 0 for s in size):
+        raise ConfigError(f"method.image_size: expected [height, width], positive multiples of 32, got {list(size)}")
+    return net.eval(), (int(size[0]), int(size[1])), source
+
+
+def _positive(cfg: Any, key: str, default: float) -> float:
+    value = get(cfg, key, default)
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"method.{key}: expected a number, got {value!r}") from None
+    if not out > 0:
+        raise ConfigError(f"method.{key}: expected a positive number, got {value!r}")
+    return out
+
+
+def build(cfg: Mapping[str, Any]) -> MethodParts:
+    """Build the deepvideomvs parts from the composed ``method`` node (configs/method/deepvideomvs.yaml)."""
+    threads = get(cfg, "threads", None)
+    if threads:
+        torch.set_num_threads(int(threads))
+    net, size, source = load_network(cfg)
+    n_meas = int(get(cfg, "n_measurement_frames", 2))
+    if n_meas < 1:
+        raise ConfigError(f"method.n_measurement_frames: expected >= 1, got {n_meas}")
+    buffer = {
+        "buffer_size": int(get(cfg, "buffer_size", 30)),
+        "keyframe_pose_distance": float(get(cfg, "keyframe_pose_distance", 0.1)),
+        "optimal_t": float(get(cfg, "optimal_t", 0.15)),
+        "optimal_r": float(get(cfg, "optimal_r", 0.0)),
+        "lost_limit": int(get(cfg, "lost_limit", 30)),
+    }
+    recompute = get(cfg, "recompute_depth_on_update", False)
+    if not isinstance(recompute, bool):
+        raise ConfigError(f"method.recompute_depth_on_update: expected true or false, got {recompute!r}")
+    color = bool(get(cfg, "color", True))
+    voxel_size = _positive(cfg, "voxel_size", 0.04)
+    trunc_voxels = _positive(cfg, "trunc_voxels", 3.0)
+    max_depth = _positive(cfg, "max_depth", 3.0)
+    weight = _positive(cfg, "weight", 1.0)
+    store = DepthStore(DepthPredictor(net, size, n_meas, buffer), recompute_on_update=recompute, keep_images=recompute)
+
+    def new_reconstruction() -> DVMVSReconstruction:
+        return DVMVSReconstruction(
+            TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth, color=color), store
+        )
+
+    return MethodParts(
+        new_reconstruction=new_reconstruction,
+        integrator=DVMVSIntegrator(color=color, weight=weight),
+        deintegrator=DVMVSDeintegrator(color=color, weight=weight),
+        info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
+              "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
+              "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth},
+    )
