@@ -305,6 +305,8 @@ def test_bad_inputs_say_what_was_expected(frames):
         vol.integrate(d, K, p, weight=-1.0)
     with pytest.raises(ValueError, match="color"):
         vol.integrate(d, K, p, color=c[:10])
+    with pytest.raises(ValueError, match="color=True"):
+        vol.integrate(d, K, p)
     with pytest.raises(ValueError, match="voxel_size"):
         TSDFVolume(voxel_size=0.0)
     with pytest.raises(ValueError, match="block_size"):

@@ -198,7 +198,7 @@ def main(argv: Sequence[str]) -> int:
     ours.warm_up(frames[0])
     probe = ours.make()  # size Open3D's hash map from our block count (Open3D does not grow it on CPU)
     for f in frames[:: max(1, len(frames) // 50)]:
-        probe.integrate(f[0], f[2], f[3])
+        probe.integrate(f[0], f[2], f[3], color=f[1])
     theirs = _Open3D(p, block_count=max(4096, 4 * probe.n_blocks * max(1, len(frames) // 50)))
     del probe
     items = [theirs.convert(f) for f in frames]

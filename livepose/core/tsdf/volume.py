@@ -231,7 +231,12 @@ class TSDFVolume:
         wq = int(round(weight * K_.WEIGHT_SCALE))
         if not 1 <= wq <= 1024 * K_.WEIGHT_SCALE:
             raise ValueError(f"weight: expected a value in [{1 / K_.WEIGHT_SCALE}, 1024], got {weight!r}")
-        if color is not None and self.color:
+        if self.color:
+            if color is None:
+                raise ValueError(
+                    "color: this volume averages colour (color=True); pass the frame's (H, W, 3) uint8 image, "
+                    "the same to integrate and deintegrate"
+                )
             c = np.asarray(color)
             if c.shape != d.shape + (3,) or c.dtype != np.uint8:
                 raise ValueError(
@@ -278,7 +283,8 @@ class TSDFVolume:
             intrinsics: (3, 3) pinhole matrix of the depth map.
             pose: (4, 4) camera-to-world (metres, OpenCV axes).
             weight: the frame's weight (stored in units of 1/16).
-            color: optional (H, W, 3) uint8 RGB aligned with the depth (used when ``color=True``).
+            color: (H, W, 3) uint8 RGB aligned with the depth; required when the volume
+                has ``color=True``, ignored otherwise.
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
         keys = self._touched_keys(d, k, p)
@@ -351,6 +357,16 @@ class TSDFVolume:
         order = np.argsort(keys, kind="stable")
         return keys[order], slots[order]
 
+    def _observed(self):
+        """Slots, (block row, local index) of every observed voxel and their (i, j, k) order."""
+        _, slots = self._sorted_slots()
+        rows, local = np.nonzero(self._weight_sum[slots] > 0)
+        B = self.block_size
+        offsets = np.stack([local // (B * B), (local // B) % B, local % B], axis=1)
+        ijk = self._coords[slots[rows]] * B + offsets
+        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+        return slots[rows[order]], local[order], ijk[order]
+
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Observed voxels, sorted by (i, j, k).
 
@@ -359,35 +375,19 @@ class TSDFVolume:
             tsdf (M,) float32 in units of the truncation (positive in front),
             weight (M,) float32 accumulated weight.
         """
-        _, slots = self._sorted_slots()
-        if slots.size == 0:
-            return np.zeros((0, 3), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
-        tsdf, observed = K_.read_tsdf(slots, self._tsdf_sum, self._weight_sum)
-        B = self.block_size
-        local = np.stack(np.meshgrid(np.arange(B), np.arange(B), np.arange(B), indexing="ij"), -1).reshape(-1, 3)
-        ijk = (self._coords[slots][:, None, :] * B + local[None]).reshape(-1, 3)
-        weight = self._weight_sum[slots].reshape(-1).astype(np.float32) / np.float32(K_.WEIGHT_SCALE)
-        obs = observed.reshape(-1)
-        ijk, tsdf, weight = ijk[obs], tsdf.reshape(-1)[obs], weight[obs]
-        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
-        return ijk[order], tsdf[order], weight[order]
+        slot, local, ijk = self._observed()
+        w = self._weight_sum[slot, local]
+        tsdf = (self._tsdf_sum[slot, local] / (w * np.float64(K_.DIST_SCALE))).astype(np.float32)
+        weight = w.astype(np.float32) / np.float32(K_.WEIGHT_SCALE)
+        return ijk.astype(np.int64), tsdf, weight
 
     def voxel_colors(self) -> np.ndarray:
         """(M, 3) float32 RGB (0..255) of the observed voxels, in the order of :meth:`voxels`."""
         if self._color_sum is None:
             raise ValueError("voxel_colors: this volume was made with color=False")
-        _, slots = self._sorted_slots()
-        if slots.size == 0:
-            return np.zeros((0, 3), np.float32)
-        B = self.block_size
-        local = np.stack(np.meshgrid(np.arange(B), np.arange(B), np.arange(B), indexing="ij"), -1).reshape(-1, 3)
-        ijk = (self._coords[slots][:, None, :] * B + local[None]).reshape(-1, 3)
-        w = self._weight_sum[slots].reshape(-1)
-        obs = w > 0
-        rgb = self._color_sum[slots].reshape(-1, 3)[obs] / w[obs, None].astype(np.float64)
-        ijk = ijk[obs]
-        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
-        return rgb[order].astype(np.float32)
+        slot, local, _ = self._observed()
+        w = self._weight_sum[slot, local].astype(np.float64)
+        return (self._color_sum[slot, local] / w[:, None]).astype(np.float32)
 
     def is_observed(self, points: Any) -> np.ndarray:
         """(N,) bool: whether the voxel nearest to each world point (N, 3) has weight > 0."""
