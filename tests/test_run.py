@@ -82,6 +82,9 @@ def test_multirun_of_the_four_strategies(tmp_path, capsys):
     assert sequence["deintegrate"] == sequence["from_scratch"] == sequence["reintegrate"] == sequence["no_updates"]
     assert runs["no_updates"]["n_bundles_update"] == 0 and runs["no_updates"]["n_skipped"] == runs["deintegrate"]["n_bundles_update"]
     assert runs["no_updates"]["latency_update_ms"] is None
+    # ... so every strategy is scored at the same checkpoints (ignored updates count for no_updates)
+    steps = {name: [line.split(",")[0] for line in (sweep / name / "checkpoints.csv").read_text().splitlines()[1:]] for name in runs}
+    assert steps["no_updates"] == steps["reintegrate"] == steps["deintegrate"] == steps["from_scratch"]
     assert "De-integration" in capsys.readouterr().out
 
 

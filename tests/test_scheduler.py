@@ -136,6 +136,7 @@ def test_cap_applies_largest_first_and_carries_the_rest_over():
     events = _feed(s, poses, {3: {0: pose_at(0.0, y=0.4), 1: pose_at(0.2, y=0.6), 2: pose_at(0.4, y=0.5)}})
     summary = [[(e.kind, e.bundle_id, e.meta.get("reason")) for e in evs if e.kind != "new"] for evs in events]
     assert summary[3] == [("update", 1, None), ("skipped", 2, "cap"), ("skipped", 0, "cap")]
+    assert [e.issued for e in events[3] if e.kind != "new"] == [True, False, False]
     assert summary[4] == [("update", 2, None), ("skipped", 0, "cap")]
     assert summary[5] == [("update", 0, None)]
     assert s.counts["update"] == 3 and s.counts["skipped"] == 3
@@ -164,6 +165,7 @@ def test_no_updates_skips_once_per_crossing_and_never_touches_the_state():
     events = _feed(s, [pose_at(0.2 * i) for i in range(5)], {2: {0: pose_at(0.0, y=0.5)}})
     skipped = [(t, e.bundle_id, e.reason) for t, evs in enumerate(events) for e in evs if e.kind == "skipped"]
     assert skipped == [(2, 0, "strategy")]
+    assert [e.issued for e in events[2] if e.kind == "skipped"] == [True]  # still a checkpoint: every strategy is scored there
     assert all(op == "+" for op, _, _ in s.reconstruction.calls) and len(s.reconstruction.calls) == 5
     np.testing.assert_array_equal(s.bundles[0].integrated_poses()[0], pose_at(0.0))
 

@@ -17,6 +17,7 @@ device: cpu                     # cpu | cuda (when the method supports it)
 save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory
 resume: null                    # path of a session checkpoint to resume from
 checkpoint_every: 0             # save a session checkpoint every N time steps (0 = never)
+warmup: true                    # integrate one frame into a throwaway scene first, so JIT/first-call costs stay out of latencies
 
 hydra:
   run:

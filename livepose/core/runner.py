@@ -3,8 +3,10 @@
 The replay is a thin loop over the live session API: at time step t the frame t arrives
 (as a :class:`LazyFrame`: only keyframes are read or rendered)
 with its own online estimate, the estimates the SLAM system issued at t for earlier
-frames become pose updates, the session steps, and when a bundle was integrated (a
-*checkpoint*) the evaluator scores the current mesh. Everything is written to the run
+frames become pose updates, the session steps, and when the scheduler issued a bundle
+(a *checkpoint*: a new bundle, an update, or an update the strategy ignores; see
+:attr:`Event.issued`) the evaluator scores the current mesh. All strategies are
+therefore scored at the same time steps. Everything is written to the run
 directory as it happens (events.jsonl, checkpoints.csv), the summary at the end
 (metrics.json, mesh_final.ply, gt_final.ply).
 """
@@ -128,6 +130,8 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
             raise ConfigError(f"max_frames: expected null or an integer >= 1, got {max_frames!r}")
         n = min(n, max_frames)
     estimates = _estimates_by_step(stream, n)
+    if get(cfg, "warmup", True):
+        _warm_up(parts, dataset, estimates, n)
     evaluator = _make_evaluator(cfg, dataset)
     identity = _identity(cfg, dataset, n)
 
@@ -185,14 +189,14 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
                 events.append(d)
                 events_fh.write(json.dumps(d) + "\n")
             events_fh.flush()
-            integrated = [e for e in step_events if e.integrated]
-            if integrated:
+            issued_events = [e for e in step_events if e.issued]
+            if issued_events:
                 row: dict[str, Any] = {
                     "t": t,
-                    "kinds": ";".join(sorted({e.kind for e in integrated})),
-                    "n_new": sum(e.kind == "new" for e in integrated),
-                    "n_update": sum(e.kind == "update" for e in integrated),
-                    "latency_ms": sum(e.latency_ms for e in integrated),
+                    "kinds": ";".join(sorted({e.kind for e in issued_events})),
+                    "n_new": sum(e.kind == "new" for e in issued_events),
+                    "n_update": sum(e.kind == "update" for e in issued_events),
+                    "latency_ms": sum(e.latency_ms for e in issued_events),
                 }
                 if evaluator is not None:
                     scored = evaluator.checkpoint(t, session.mesh(), session.current_poses(t + 1))
@@ -226,6 +230,29 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
         metrics["wall_s"],
     )
     return metrics
+
+
+def _warm_up(parts: Any, dataset: Any, estimates: dict[int, dict[int, np.ndarray]], n: int) -> None:
+    """Integrate (and de-integrate) one frame into a throwaway reconstruction, untimed.
+
+    One-time costs (JIT compilation, lazy buffers, the first torch call) would otherwise
+    land in the latency of whichever event comes first and bias the per-strategy means.
+    The method's integrator is shared by every reconstruction (MethodParts), so this
+    leaves the real one untouched.
+    """
+    from livepose.core.interfaces import Bundle, pose_is_valid
+
+    for t in range(n):
+        pose = estimates.get(t, {}).get(t)
+        if pose is not None and pose_is_valid(pose):
+            break
+    else:
+        return
+    bundle = Bundle(-1, [dataset[t]], np.asarray(pose, dtype=np.float64)[None])
+    scratch = parts.new_reconstruction()
+    parts.integrator.integrate(scratch, bundle)
+    if parts.deintegrator is not None:
+        parts.deintegrator.deintegrate(scratch, bundle)
 
 
 def _fmt(v: Any) -> str:

@@ -42,6 +42,18 @@ class Event:
         return self.kind in ("new", "update")
 
     @property
+    def issued(self) -> bool:
+        """True when the scheduler issued this bundle to the strategy: ``new``, ``update``, or an
+        update the strategy chose to ignore (``skipped``, reason ``strategy``).
+
+        A time step with an issued event is a checkpoint. Counting ignored updates keeps the
+        checkpoints of every strategy at the same time steps, because the filter's decisions do
+        not depend on the strategy. Without this, ``no_updates`` would never be scored right
+        after a loop closure, and its mean would not be comparable with the others.
+        """
+        return self.kind in ("new", "update") or (self.kind == "skipped" and self.meta.get("reason") == "strategy")
+
+    @property
     def reason(self) -> Optional[str]:
         return self.meta.get("reason")
 
