@@ -48,7 +48,7 @@ def test_checkpoints_give_rows_and_a_summary(scene):
     r2 = ev.checkpoint(11, shifted, poses[:12])
     assert ROW_KEYS <= set(r1) and ev.rows == [r1, r2]
     assert r1["t"] == 5 and r1["fscore"] > 0.9 and r2["fscore"] < r1["fscore"]
-    assert r1["n_views"] == 3 and r2["n_views"] == 6  # frames 0, 2, 4 (, 6, 8, 10)
+    assert r1["n_views"] == 4 and r2["n_views"] == 7  # frames 0, 2, 4 (, 6, 8, 10) and t
     s = ev.summary()
     assert s["fscore"] == pytest.approx((r1["fscore"] + r2["fscore"]) / 2)
     assert s["n_checkpoints"] == 2 and s["eval_s"] == pytest.approx(ev.elapsed_s)

@@ -104,8 +104,10 @@ def test_state_dict_resume_continues_exactly():
 
 
 def test_selected_frames_and_empty_start():
-    assert selected_frames(9, 4).tolist() == [0, 4, 8]
+    assert selected_frames(9, 4).tolist() == [0, 4, 8, 9]  # the checkpoint's own frame is always in
+    assert selected_frames(8, 4).tolist() == [0, 4, 8]
     assert selected_frames(9, 4, n_frames=5).tolist() == [0, 4]
+    assert selected_frames(0, 4).tolist() == [0]
     ds = SceneDataset(3)
     live = LiveGroundTruth(ds)
     live.update(2, np.full((3, 4, 4), np.nan))  # every pose lost: an empty volume and mesh

@@ -6,9 +6,12 @@ enabled: true          # false: no evaluation (metrics.json then has no acc..fsc
 voxel_size: 0.04       # metres
 trunc_voxels: 3        # truncation distance in voxels (12 cm)
 max_depth: 3.0         # metres; deeper GT depth is ignored
-# Frames used by the live GT and by trimming: 0, stride, 2*stride, ... <= t.
-# 4 keeps the evaluation at or below the reconstruction time of the rgbd method on the
-# hololens sample (docs/performance.md, "Evaluation"); 1 uses every frame.
+# Frames used by the live GT and by trimming: 0, stride, 2*stride, ... <= t, and t itself.
+# 4 cuts the evaluation's fusion and rendering 4x against every frame (1); on the
+# fast-moving hololens sample its final GT holds 87% of the every-frame GT's surface
+# (8: 72%), and the trimming uses the same views, so prediction and GT stay comparable.
+# Even so the evaluation costs more than the rgbd reconstruction: docs/performance.md,
+# "Evaluation", has the figures for strides 1, 4, 8.
 stride: 4
 # trimming: render the predicted mesh into those cameras and re-fuse the depths, so
 # geometry no camera saw is not scored

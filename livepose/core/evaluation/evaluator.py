@@ -104,7 +104,6 @@ class OnlineEvaluator:
         self.elapsed_s = 0.0
         self.live_gt: Optional[LiveGroundTruth] = None
         self.trimmer: Optional[MeshTrimmer] = None
-        self._sizes: dict[int, tuple[int, int]] = {}
         if self.cfg.enabled:
             c = self.cfg
             self.live_gt = LiveGroundTruth(dataset, c.voxel_size, c.trunc_voxels, c.max_depth, c.stride, c.depth_cache_mb)

@@ -22,9 +22,16 @@ __all__ = ["LiveGroundTruth", "selected_frames"]
 
 
 def selected_frames(t: int, stride: int, n_frames: Optional[int] = None) -> np.ndarray:
-    """Indices of the frames the evaluation uses at time t: 0, stride, 2 stride, ... <= t."""
+    """Indices of the frames the evaluation uses at time t: 0, stride, 2 stride, ... <= t, and t.
+
+    Frame t itself is always in, so the newest surface is never missing from GT_t
+    (at the next checkpoint it leaves again unless it is on the stride grid).
+    """
     last = t if n_frames is None else min(t, n_frames - 1)
-    return np.arange(0, last + 1, stride, dtype=np.int64)
+    grid = np.arange(0, last + 1, stride, dtype=np.int64)
+    if last >= 0 and (len(grid) == 0 or grid[-1] != last):
+        grid = np.append(grid, np.int64(last))
+    return grid
 
 
 class LiveGroundTruth:
