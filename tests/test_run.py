@@ -117,3 +117,16 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
     assert any(e["kind"] == "update" and e["t"] >= 60 for e in resumed_events)  # de-integration after the resume
     with pytest.raises(ConfigError, match="other settings for \\['strategy'\\]"):
         run_online(compose("run", [*TINY, "strategy=reintegrate", f"resume={cut}"]), tmp_path / "other")
+
+
+@pytest.mark.slow
+def test_demo_prints_the_three_strategy_table(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the demo writes outputs/demo/<time>/<strategy> under the cwd
+    assert cli.main(["demo", *TINY]) == 0
+    out = capsys.readouterr().out
+    table = out[out.index("livepose demo:"):]
+    for label in ("No updates", "Re-integration", "De-integration"):
+        assert label in table
+    assert "From scratch" not in table
+    (demo_dir,) = (tmp_path / "outputs" / "demo").iterdir()
+    assert sorted(p.name for p in demo_dir.iterdir() if p.is_dir()) == ["deintegrate", "no_updates", "reintegrate"]
