@@ -196,10 +196,10 @@ def main(argv: Sequence[str]) -> int:
     frames = _load_frames(cfg)
     ours = _Ours(p)
     ours.warm_up(frames[0])
-    probe = ours.make()  # size Open3D's hash map from our block count (Open3D does not grow it on CPU)
-    for f in frames[:: max(1, len(frames) // 50)]:
+    probe = ours.make()  # untimed: our block count sizes Open3D's hash map (it grows, but rehashing would be timed)
+    for f in frames:
         probe.integrate(f[0], f[2], f[3], color=f[1])
-    theirs = _Open3D(p, block_count=max(4096, 4 * probe.n_blocks * max(1, len(frames) // 50)))
+    theirs = _Open3D(p, block_count=max(1024, int(1.5 * probe.n_blocks)))
     del probe
     items = [theirs.convert(f) for f in frames]
     theirs.integrate(items[0], theirs.make())  # warm-up
