@@ -11,7 +11,9 @@ from typing import Any
 
 from livepose.core.posestream.stream import PoseStream
 
-__all__ = ["PoseStream", "posestream_specs", "make_posestream"]
+from livepose.core.posestream.fileformat import read_posestream, write_posestream
+
+__all__ = ["PoseStream", "posestream_specs", "make_posestream", "read_posestream", "write_posestream"]
 
 
 def _make_static(cfg: Any, dataset: Any) -> PoseStream:
@@ -20,11 +22,25 @@ def _make_static(cfg: Any, dataset: Any) -> PoseStream:
     return make_static(cfg, dataset)
 
 
+def _make_livepose(cfg: Any, dataset: Any) -> PoseStream:
+    from livepose.core.posestream.specs_impl import make_livepose
+
+    return make_livepose(cfg, dataset)
+
+
+def _make_simulated(cfg: Any, dataset: Any) -> PoseStream:
+    from livepose.core.posestream.specs_impl import make_simulated
+
+    return make_simulated(cfg, dataset)
+
+
 def posestream_specs() -> list:
     from livepose.core.specs import PoseStreamSpec
 
     return [
         PoseStreamSpec("static", "ground-truth poses, each issued at its own frame, never updated", _make_static),
+        PoseStreamSpec("livepose", "a LivePose pose-stream file: issued frame, frame, 3x4 camera-to-world per line", _make_livepose),
+        PoseStreamSpec("simulated", "SLAM simulator: drift, local refinement, loop closures, lost tracking, final optimisation", _make_simulated),
     ]
 
 
