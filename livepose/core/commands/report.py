@@ -51,14 +51,16 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     for ax, (key, group) in zip(axes[:, 0], panels.items()):
         order = list(STRATEGY_LABELS)
         group = sorted(group, key=lambda r: (order.index(r.metrics["strategy"]) if r.metrics["strategy"] in order else len(order), str(r.path)))
-        for run in group:
+        styles = ("-", "--", "-.", ":")
+        for n_run, run in enumerate(group):
             ck = [c for c in (run.checkpoints or []) if c.get("fscore") is not None]
             if not ck:
                 continue
             ts = [c["t"] for c in ck]
             fs = [c["fscore"] for c in ck]
             label = STRATEGY_LABELS.get(run.metrics["strategy"], run.metrics["strategy"])
-            (line,) = ax.plot(ts, fs, label=label, linewidth=1.4)
+            # line styles differ so that strategies with equal scores stay visible
+            (line,) = ax.plot(ts, fs, label=label, linewidth=1.4, linestyle=styles[n_run % len(styles)])
             n_lines += 1
             upd = set(run.update_times)
             marked = [(t, f) for t, f in zip(ts, fs) if t in upd]
