@@ -1,0 +1,6 @@
+# `livepose posestream simulate [overrides] posestream.out=FILE`: the pose stream of a
+# dataset, written in the LivePose format (any posestream= works: simulated, static, livepose).
+defaults:
+  - _self_
+  - dataset: synthetic          # dataset=hololens | dvmvs dataset.root=DIR | scannet | tum | sevenscenes
+  - posestream: simulated       # posestream.preset=scannet_like | mild | severe, posestream.seed=N
