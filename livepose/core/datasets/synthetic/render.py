@@ -10,7 +10,9 @@ every view sees the same surface colour: photometric stereo stays consistent).
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import Optional
 
 import numba
 import numpy as np
@@ -150,24 +152,33 @@ class SceneRenderer:
         self.lights = np.ascontiguousarray(lights, dtype=np.float32)
         self.ambient = float(ambient)
 
-    def render(self, pose: np.ndarray, K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, pose: np.ndarray, K: np.ndarray, height: int, width: int, timings: Optional[dict] = None) -> tuple[np.ndarray, np.ndarray]:
         """RGB (H, W, 3) uint8 and z-depth (H, W) float32 metres (0 = no hit) for one view.
 
         ``pose`` is 4x4 camera-to-world (metres, OpenCV axes); ``K`` the (3, 3) intrinsics.
+        ``timings``, when given, receives the seconds spent on rays, ray casting and shading.
         """
+        t0 = time.perf_counter()
         H, W = int(height), int(width)
         K_inv = np.linalg.inv(np.asarray(K, dtype=np.float64))
         R = np.ascontiguousarray(pose[:3, :3], dtype=np.float64)
         origin = np.ascontiguousarray(pose[:3, 3], dtype=np.float64)
         rays = np.empty((H, W, 6), dtype=np.float32)
         self._rows(lambda a, b: _make_rays(K_inv, R, origin, rays, a, b), H)
+        t1 = time.perf_counter()
         hits = self.scene.cast_rays(self._o3c.Tensor.from_numpy(rays))
         t_hit = hits["t_hit"].numpy()
         prim = hits["primitive_ids"].numpy()
+        t2 = time.perf_counter()
         rgb = np.empty((H, W, 3), dtype=np.uint8)
         depth = np.empty((H, W), dtype=np.float32)
         args = (rays, t_hit, prim, self.tri_normal, self.tri_axis, self.tri_material, self.tex_offset, self.textures, self.lights, self.ambient, rgb, depth)
         self._rows(lambda a, b: _shade(*args, a, b), H)
+        if timings is not None:
+            t3 = time.perf_counter()
+            timings["rays_s"] = timings.get("rays_s", 0.0) + (t1 - t0)
+            timings["raycast_s"] = timings.get("raycast_s", 0.0) + (t2 - t1)
+            timings["shade_s"] = timings.get("shade_s", 0.0) + (t3 - t2)
         return rgb, depth
 
     def _rows(self, job, H: int) -> None:
