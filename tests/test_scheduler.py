@@ -289,3 +289,44 @@ def test_lazy_frames_are_loaded_only_for_keyframes():
     s.add_frame(bad, pose_at(5.0))
     with pytest.raises(ValueError, match="LazyFrame 9"):
         s.step()
+
+
+class _Clock:
+    """A fake perf_counter that the fake method advances by 1 s per frame it touches."""
+
+    now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_latency_is_the_method_work_per_event(monkeypatch):
+    import livepose.core.scheduler.session as session_module
+    from scheduler_helpers import CountDeintegrator, CountIntegrator
+
+    clock = _Clock()
+    monkeypatch.setattr(session_module.time, "perf_counter", clock)
+
+    class SlowPlus(CountIntegrator):
+        def integrate(self, rec, bundle):
+            super().integrate(rec, bundle)
+            clock.now += len(bundle)
+
+    class SlowMinus(CountDeintegrator):
+        def deintegrate(self, rec, bundle):
+            super().deintegrate(rec, bundle)
+            clock.now += len(bundle)
+
+    def latencies(strategy):
+        parts = count_parts()
+        parts.integrator, parts.deintegrator = SlowPlus(), SlowMinus()
+        s = OnlineSession(parts, strategy, {"bundle_size": 2, "update_threshold_m": 0.3})
+        moved = {0: pose_at(0.0, y=1), 2: pose_at(0.4, y=1)}  # bundles 0 and 1 cross at step 5
+        events = _feed(s, [pose_at(0.2 * i) for i in range(6)], {5: moved})
+        return [(e.kind, e.bundle_id, e.latency_ms) for evs in events for e in evs]
+
+    # a new bundle of 2 frames costs 2 s; a de- plus re-integration 4 s
+    assert latencies("deintegrate") == [("new", 0, 2000.0), ("new", 1, 2000.0), ("new", 2, 2000.0), ("update", 0, 4000.0), ("update", 1, 4000.0)]
+    # from_scratch rebuilds all 3 bundles (6 s) once; both updates wait for all of it
+    assert latencies("from_scratch")[-2:] == [("update", 0, 6000.0), ("update", 1, 6000.0)]
+    assert latencies("no_updates")[-2:] == [("skipped", 0, 0.0), ("skipped", 1, 0.0)]

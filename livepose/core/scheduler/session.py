@@ -340,14 +340,19 @@ class OnlineSession:
         return events
 
     def _apply(self, planned: list[PlannedUpdate]) -> list[float]:
-        """Run the strategy; seconds of method work per update (a batched strategy's time is split evenly)."""
+        """Run the strategy; seconds of method work per update.
+
+        A batched strategy (``from_scratch``) does the work of all of the step's updates at
+        once, and none of them is in the reconstruction before all of it is done, so each of
+        them gets the whole batch time as its latency.
+        """
         if not planned:
             return []
         ctx = _Context(self)
         if self.strategy.batched:
             start = self._timer.seconds
             self.strategy.apply_updates(ctx, planned)
-            return [(self._timer.seconds - start) / len(planned)] * len(planned)
+            return [self._timer.seconds - start] * len(planned)
         out = []
         for update in planned:
             start = self._timer.seconds

@@ -74,8 +74,8 @@ class Strategy(abc.ABC):
         applies_updates: False for a strategy that ignores updates; the session then logs
             them as ``skipped`` without calling :meth:`apply_updates`.
         batched: True when :meth:`apply_updates` should get all of a step's updates in
-            one call (``from_scratch`` rebuilds once per step); its time is then split
-            evenly over them. Otherwise it gets one update per call, timed one by one.
+            one call (``from_scratch`` rebuilds once per step); each of them then
+            gets the whole call's time as its latency. Otherwise it gets one update per call, timed one by one.
 
     The session records what the method holds from the context calls themselves, so a
     strategy never has to book-keep the integrated poses.
