@@ -10,7 +10,8 @@ simulated stream, strategy deintegrate), one after the other:
    GT, trimming, metrics); the wall-time difference of the two runs also counts the
    predicted mesh extracted at each checkpoint for the evaluation.
 
-A short warm-up run comes first (numba kernels, Open3D's first ray cast). Prints a
+CPU seconds of the process are reported next to wall seconds: on a shared machine they
+are the steadier figure. A short warm-up run comes first (numba kernels, Open3D's first ray cast). Prints a
 table, then one JSON line. Extra arguments are ``livepose run`` overrides
 (``eval.stride=8``, ``max_frames=100``, ``posestream=static`` ...); ``--out DIR`` keeps
 the two run directories (default: a temporary folder).
@@ -23,6 +24,7 @@ import csv
 import json
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -51,14 +53,21 @@ def _sum_rows(path: Path, keys: Sequence[str]) -> dict[str, float]:
     return {k[: -len("_ms")] + "_s": sum(float(r[k]) for r in rows if r.get(k) not in (None, "")) / 1000.0 for k in keys}
 
 
-def _one_run(overrides: list[str], out_dir: Path) -> tuple[dict[str, Any], float]:
+def _cpu_s() -> float:
+    """CPU seconds of this process, all threads (robust to other jobs on a shared machine)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _one_run(overrides: list[str], out_dir: Path) -> tuple[dict[str, Any], float, float]:
+    """(metrics, wall seconds, CPU seconds) of one ``run_online``."""
     from livepose.core.config import compose
     from livepose.core.runner import run_online
 
     cfg = compose("run", overrides)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     metrics = run_online(cfg, out_dir)
-    return metrics, time.perf_counter() - t0
+    return metrics, time.perf_counter() - t0, _cpu_s() - c0
 
 
 def main(argv: list[str]) -> int:
@@ -71,8 +80,8 @@ def main(argv: list[str]) -> int:
 
     # warm-up (numba kernels, Open3D's first ray cast, imports): not part of the figures
     _one_run([*overrides, "max_frames=24", "eval.enabled=true"], base / "warmup")
-    recon, recon_wall = _one_run([*overrides, "eval.enabled=false"], base / "recon_only")
-    full, full_wall = _one_run([*overrides, "eval.enabled=true"], base / "with_eval")
+    recon, recon_wall, recon_cpu = _one_run([*overrides, "eval.enabled=false"], base / "recon_only")
+    full, full_wall, full_cpu = _one_run([*overrides, "eval.enabled=true"], base / "with_eval")
     parts = _sum_rows(
         base / "with_eval" / "checkpoints.csv",
         ("gt_fuse_ms", "gt_mesh_ms", "trim_cull_ms", "trim_render_ms", "trim_fuse_ms", "trim_mesh_ms", "metrics_ms"),
@@ -94,6 +103,10 @@ def main(argv: list[str]) -> int:
         "eval_ms_per_checkpoint": 1000.0 * eval_s / n_ck if n_ck else None,
         "eval_run_wall_s": full_wall,
         "eval_overhead_wall_s": full_wall - recon_wall,
+        "recon_run_cpu_s": recon_cpu,
+        "eval_run_cpu_s": full_cpu,
+        "eval_overhead_cpu_s": full_cpu - recon_cpu,
+        "eval_over_recon_run_cpu": (full_cpu - recon_cpu) / recon_cpu if recon_cpu else None,
         "eval_over_recon_method": eval_s / float(recon.get("recon_s") or float("nan")) if recon.get("recon_s") else None,
         "eval_over_recon_run": eval_s / recon_wall if recon_wall else None,
         "fscore": full.get("fscore"),
@@ -115,5 +128,7 @@ def main(argv: list[str]) -> int:
         print(f"|   {k[:-2]} | {v:.2f} |")
     print(f"| run with evaluation (wall) | {full_wall:.2f} |")
     print(f"| evaluation overhead (wall difference) | {full_wall - recon_wall:.2f} |")
+    print(f"| reconstruction run, eval off (CPU) | {recon_cpu:.2f} |")
+    print(f"| evaluation overhead (CPU difference) | {full_cpu - recon_cpu:.2f} |")
     print(json.dumps(result))
     return 0

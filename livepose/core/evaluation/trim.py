@@ -46,22 +46,37 @@ def scaled_camera(K: np.ndarray, hw: tuple[int, int], scale: float) -> tuple[np.
     return out, (h, w)
 
 
+_DIRS_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _camera_dirs(K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(H*W, 3) camera-frame ray directions (z = 1) through the pixel centres; cached,
+    since every view of a sequence shares them."""
+    key = (int(hw[0]), int(hw[1]), np.asarray(K, dtype=np.float64).tobytes())
+    dirs = _DIRS_CACHE.get(key)
+    if dirs is None:
+        h, w = hw
+        v, u = np.mgrid[0:h, 0:w]
+        x = (u.reshape(-1) - K[0, 2]) / K[0, 0]
+        y = (v.reshape(-1) - K[1, 2]) / K[1, 1]
+        dirs = np.stack([x, y, np.ones_like(x)], axis=1)
+        if len(_DIRS_CACHE) > 16:
+            _DIRS_CACHE.clear()
+        _DIRS_CACHE[key] = dirs
+    return dirs
+
+
 def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """(H*W, 6) float32 rays (origin, direction) in world coordinates, one per pixel centre.
 
     Directions have camera-z component 1, so a hit distance is the pixel's z-depth.
     ``pose`` is camera-to-world (metres, OpenCV axes: x right, y down, z forward).
     """
-    h, w = hw
-    v, u = np.mgrid[0:h, 0:w]
-    x = (u.reshape(-1) - K[0, 2]) / K[0, 0]
-    y = (v.reshape(-1) - K[1, 2]) / K[1, 1]
-    dirs_cam = np.stack([x, y, np.ones_like(x)], axis=1)
+    dirs_cam = _camera_dirs(K, hw)
     R, c = pose[:3, :3], pose[:3, 3]
-    dirs = dirs_cam @ R.T
-    rays = np.empty((h * w, 6), dtype=np.float32)
+    rays = np.empty((len(dirs_cam), 6), dtype=np.float32)
     rays[:, :3] = c
-    rays[:, 3:] = dirs
+    rays[:, 3:] = dirs_cam @ R.T
     return rays
 
 
