@@ -104,7 +104,7 @@ def test_dvmvs_malformed_intrinsics(tmp_path):
 
 def test_registered_names():
     names = {s.name for s in dataset_specs()}
-    assert {"dvmvs"} <= names
+    assert {"dvmvs", "synthetic", "scannet", "tum", "sevenscenes"} <= names
 
 
 @pytest.mark.shared

@@ -25,6 +25,24 @@ def _open_synthetic(cfg: Any) -> Dataset:
     return open_synthetic(cfg)
 
 
+def _open_scannet(cfg: Any) -> Dataset:
+    from livepose.core.datasets.scannet import open_scannet
+
+    return open_scannet(cfg)
+
+
+def _open_tum(cfg: Any) -> Dataset:
+    from livepose.core.datasets.tum import open_tum
+
+    return open_tum(cfg)
+
+
+def _open_sevenscenes(cfg: Any) -> Dataset:
+    from livepose.core.datasets.sevenscenes import open_sevenscenes
+
+    return open_sevenscenes(cfg)
+
+
 def dataset_specs() -> list:
     """The core datasets' :class:`~livepose.core.specs.DatasetSpec` list."""
     from livepose.core.specs import DatasetSpec
@@ -32,6 +50,9 @@ def dataset_specs() -> list:
     return [
         DatasetSpec("synthetic", "procedural textured rooms rendered with Open3D raycasting: exact depth, poses, mesh", _open_synthetic),
         DatasetSpec("dvmvs", "DeepVideoMVS scene folder: K.txt, poses.txt, images/*.png, depth/*.png (mm)", _open_dvmvs),
+        DatasetSpec("scannet", "ScanNet SensReader export: color/*.jpg, depth/*.png (mm), pose/*.txt (-inf = lost), intrinsic/", _open_scannet),
+        DatasetSpec("tum", "TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt (timestamps associated, depth / 5000)", _open_tum),
+        DatasetSpec("sevenscenes", "7-Scenes (tsdf-fusion layout): frame-XXXXXX.color/.depth/.pose, camera-intrinsics.txt", _open_sevenscenes),
     ]
 
 

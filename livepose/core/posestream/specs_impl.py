@@ -23,6 +23,8 @@ def make_livepose(cfg: Any, dataset: Any) -> PoseStream:
 
     c = _plain(cfg)
     value = c.get("file")
+    if value in (None, "", "???") and getattr(dataset, "livepose_stream_path", None) is not None:
+        value = str(dataset.livepose_stream_path)  # the dataset ships the scene's stream (ScanNet)
     if value in (None, "", "???"):
         raise ConfigError("posestream=livepose: posestream.file is required (a LivePose pose-stream file), e.g. posestream.file=poses.txt")
     path = Path(os.path.expanduser(str(value)))
