@@ -71,9 +71,9 @@ class _Recorder:
     def new_state(self):
         return None
 
-    def process_fragment(self, state, images, ks, poses, mode, gt):
+    def process_fragment(self, state, images, ks, poses, mode, gt=None):
         pts = np.array([[0, 0, 1.95], [0, 0, 0.5]])
-        self.gts.append((mode, gt(2, pts)))
+        self.gts.append((mode, None if gt is None else gt(2, pts)))
 
         class R:
             loss = torch.tensor(float(len(self.gts)), requires_grad=True)
@@ -95,3 +95,11 @@ def test_each_step_is_supervised_with_the_live_gt_of_that_moment():
     assert near_wall == pytest.approx([0.05 / 0.3, 0.05 / 0.3, 0.05 / 0.3, 1.0, 0.05 / 0.3], rel=1e-5)
     assert set(figures) == {"loss_new", "loss_deint", "loss_reint"}
     assert figures["loss_reint"] == 5.0 and float(loss.detach()) == pytest.approx(3.0)
+
+
+def test_context_calls_build_the_scene_without_supervision():
+    calls = [Call("integrate", (0, 1), _moving_poses(2, 0.0)), Call("integrate", (2, 3), _moving_poses(2, 0.0))]
+    rec = _Recorder()
+    loss, figures = run_episode(rec, _Scene(_Cache(), calls), calls, max_depth=3.0, n_context=1)
+    assert [g is None for _, g in rec.gts] == [True, False]
+    assert figures == {"loss_new": 2.0}

@@ -24,7 +24,6 @@ detached (truncated back-propagation, one step deep).
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,13 +117,17 @@ class _Scene:
         self.updates = make_episodes(trace)
 
 
-def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float) -> tuple[torch.Tensor, dict]:
-    """Run the calls from an empty scene; return the mean step loss and per-kind figures."""
+def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float,
+                n_context: int = 0) -> tuple[torch.Tensor, dict]:
+    """Run the calls from an empty scene; return the mean step loss and per-kind figures.
+
+    The first ``n_context`` calls only build the scene (no loss), the others are supervised.
+    """
     state = model.new_state()
     integrated: dict[int, np.ndarray] = {}
     losses, figures = [], {"new": [], "deint": [], "reint": []}
     seen: set = set()
-    for call in calls:
+    for n, call in enumerate(calls):
         frames = [scene.cache.frame(i) for i in call.frames]
         if call.op == "integrate":
             kind = "reint" if frozenset(call.frames) in seen else "new"
@@ -144,6 +147,10 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
 
         images = torch.from_numpy(np.stack([f.image for f in frames]))
         ks = np.stack([f.intrinsics for f in frames])
+        if n < n_context:  # builds the scene the supervised steps start from; no loss, no graph
+            with torch.no_grad():
+                model.process_fragment(state, images, ks, call.poses, mode=call.op)
+            continue
         res = model.process_fragment(state, images, ks, call.poses, mode=call.op, gt=gt)
         if res.loss is not None:
             losses.append(res.loss)
@@ -165,6 +172,80 @@ def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mappin
     if not trace:
         raise ConfigError(f"training scene {dict(cfg_node)}: the scheduler issued no bundle in {n} frames")
     return _Scene(SceneCache(dataset, size), trace)
+
+
+def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene]) -> dict:
+    """Mean step loss per kind (new / deint / reint) on fixed held-out episodes (2 per scene)."""
+    rng = np.random.default_rng(0)
+    figs: dict[str, list] = {}
+    for scene in val_scenes:
+        picks = [scene.updates[int(i)] for i in rng.permutation(len(scene.updates))[:2]]
+        if not picks:
+            picks = [[scene.trace[i] for i in scene.integrations[:2]]]
+        for calls in picks:
+            _, f = run_episode(model, scene, calls, model.cfg.max_depth)
+            for key, v in f.items():
+                figs.setdefault("val_" + key, []).append(v)
+    return {k: float(np.mean(v)) for k, v in figs.items()}
+
+
+def recalibrate_batchnorm(model: NeuralRecon, scenes: list[_Scene], n_fragments: int = 24, seed: int = 0) -> int:
+    """Re-estimate every BatchNorm's running statistics with the final weights.
+
+    Why: MNASNet's BatchNorm momentum is 0.0003 (torchvision's), so after a few hundred
+    CPU steps its running statistics are still near their initial values and eval mode
+    would see features the heads never saw (every occupancy logit < 0). This runs
+    ``n_fragments`` training fragments forward in train mode without gradients, with a
+    cumulative average, then restores the momenta. Returns the fragments used.
+    """
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    rng = np.random.default_rng(seed)
+    model.train()
+    used = 0
+    with torch.no_grad():
+        while used < n_fragments:
+            scene = scenes[int(rng.integers(len(scenes)))]
+            state = model.new_state()
+            k = int(rng.integers(len(scene.integrations)))
+            for i in scene.integrations[max(0, k - 1): k + 1]:
+                call = scene.trace[i]
+                frames = [scene.cache.frame(j) for j in call.frames]
+                model.process_fragment(state, torch.from_numpy(np.stack([f.image for f in frames])),
+                                       np.stack([f.intrinsics for f in frames]), call.poses)
+                used += 1
+    for m, mom in zip(bns, momenta):
+        m.momentum = mom
+    model.eval()
+    return used
+
+
+def finalize(model: NeuralRecon, final_path: str | Path, scenes: list[_Scene], val_scenes: list[_Scene]) -> dict:
+    """Load ``final.pt`` into ``model``, recalibrate BatchNorm, validate, write ``final.pt`` back."""
+    blob = torch.load(final_path, map_location="cpu", weights_only=True)
+    model.load_state_dict(blob["state_dict"])
+    n = recalibrate_batchnorm(model, scenes)
+    with torch.no_grad():
+        metrics = validate_episodes(model, val_scenes) if val_scenes else {}
+    blob["state_dict"] = model.state_dict()
+    blob["meta"]["bn_recalibration_fragments"] = n
+    blob["meta"]["metrics_before_recalibration"] = blob["meta"].get("metrics", {})
+    blob["meta"]["metrics"] = metrics
+    torch.save(blob, final_path)
+    return metrics
+
+
+def export_weights(final: str | Path, dest: str | Path) -> Path:
+    """Copy a ``final.pt`` with its float tensors stored as float16 (half the size; loading casts back)."""
+    blob = torch.load(final, map_location="cpu", weights_only=True)
+    blob["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in blob["state_dict"].items()}
+    dest = Path(str(dest))
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(blob, dest)
+    return dest
 
 
 def train(cfg: Any) -> dict:
@@ -197,29 +278,19 @@ def train(cfg: Any) -> dict:
             s = int(rng.integers(len(scenes)))
             scene = scenes[s]
             if scene.updates and rng.random() < p_update:
-                yield s, scene.updates[int(rng.integers(len(scene.updates)))]
+                calls = scene.updates[int(rng.integers(len(scene.updates)))]
+                yield s, calls, len(calls) - 3  # the context bundle builds the scene, unsupervised
             else:
                 k = int(rng.integers(len(scene.integrations)))
                 first = max(0, k - int(rng.integers(1, 3)))
-                yield s, [scene.trace[i] for i in scene.integrations[first: k + 1]]
+                yield s, [scene.trace[i] for i in scene.integrations[first: k + 1]], 0
 
     def loss_fn(m: NeuralRecon, batch):
-        s, calls = batch
-        return run_episode(m, scenes[s], calls, model_cfg.max_depth)
+        s, calls, n_context = batch
+        return run_episode(m, scenes[s], calls, model_cfg.max_depth, n_context)
 
     def validate(m: NeuralRecon) -> dict:
-        rng = np.random.default_rng(0)
-        figs: dict[str, list] = {}
-        for scene in val_scenes:
-            picks = [scene.updates[int(i)] for i in rng.permutation(len(scene.updates))[:2]]
-            if not picks:
-                k = scene.integrations
-                picks = [[scene.trace[i] for i in k[:2]]]
-            for calls in picks:
-                _, f = run_episode(m, scene, calls, model_cfg.max_depth)
-                for key, v in f.items():
-                    figs.setdefault("val_" + key, []).append(v)
-        return {k: float(np.mean(v)) for k, v in figs.items()}
+        return validate_episodes(m, val_scenes)
 
     out_dir = get(cfg, "out_dir") or "outputs/train/neuralrecon"
     counts = {"train_scenes": len(scenes), "update_episodes": sum(len(s.updates) for s in scenes),
@@ -227,10 +298,11 @@ def train(cfg: Any) -> dict:
     meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon"}
     result = fit(model, make_batches, loss_fn, dict(to_plain(get(cfg, "optim")) or {}, seed=int(get(cfg, "seed", 0))),
                  out_dir, validate=validate if val_scenes else None, meta=meta, resume=bool(get(cfg, "resume", True)))
+    metrics = finalize(model, result.weights, scenes, val_scenes)
     export = get(cfg, "export")
     if export:
-        Path(str(export)).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(result.weights, str(export))
-    return {"steps": result.steps, "final_loss": result.final_loss, "metrics": result.metrics,
+        export_weights(result.weights, export)
+    return {"steps": result.steps, "final_loss": result.final_loss, "metrics_before_bn_recalibration": result.metrics,
+            "metrics": metrics,
             "seconds": round(result.seconds, 1), "prep_seconds": round(prep_seconds, 1), **counts,
             "weights": str(result.weights), "export": str(export) if export else None}
