@@ -213,3 +213,33 @@ def test_training_loss_backpropagates_into_g_minus():
     g_plus = model.neucon_net.gru_fusion.fusion_nets[0].convz.net.weight.grad
     assert g_minus is not None and float(g_minus.abs().sum()) > 0
     assert g_plus is None
+
+
+def test_registered_as_a_learned_trainable_method_with_shipped_weights():
+    from livepose.core.plugins import get_method
+    from livepose.plugins.neuralrecon.method import DEFAULT_WEIGHTS
+
+    spec = get_method("neuralrecon")
+    assert spec.deintegration == "learned" and spec.train is not None and not spec.needs_depth
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 8 * 2**20
+    parts = spec.build({"name": "neuralrecon", "weights": "default", "model": {}})
+    assert parts.info["integration"] == "non-linear (features)"
+    assert parts.deintegrator is not None
+    model = parts.integrator.model
+    assert not model.training and model.cfg.image_width % 32 == 0
+
+
+def test_bad_weights_files_name_the_file(tmp_path):
+    from livepose.core.errors import DataFormatError
+    from livepose.plugins.neuralrecon.method import load_model
+
+    with pytest.raises(DataFormatError, match="not found"):
+        load_model(tmp_path / "none.pt")
+    junk = tmp_path / "junk.pt"
+    torch.save({"weights": 1}, junk)
+    with pytest.raises(DataFormatError, match="junk.pt"):
+        load_model(junk)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"state_dict": {"backbone2d.out1.weight": torch.zeros(1)}, "meta": {"model": SMALL}}, wrong)
+    with pytest.raises(DataFormatError, match="do not fit"):
+        load_model(wrong)

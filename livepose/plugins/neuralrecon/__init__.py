@@ -1,8 +1,34 @@
-"""The `neuralrecon` method plugin (not implemented yet: registers nothing)."""
+"""The `neuralrecon` method plugin: NeuralRecon with a learned de-integration GRU (G-).
 
-from livepose import hookimpl
+F+ fuses each bundle (fragment) into a persistent sparse hidden state with the GRU G+;
+F- is a second GRU, G-, trained with the live ground truth to remove a stale bundle's
+contribution (the livepose paper, Sec. 4.4). See docs/neuralrecon.md.
+"""
+
+from livepose import MethodSpec, hookimpl
+
+
+def _build(cfg):
+    from livepose.plugins.neuralrecon.method import build
+
+    return build(cfg)
+
+
+def _train(cfg):
+    from livepose.plugins.neuralrecon.train import train
+
+    return train(cfg)
 
 
 @hookimpl
 def register_methods():
-    return []
+    return [
+        MethodSpec(
+            name="neuralrecon",
+            description="NeuralRecon (sparse GRU fusion of image features) with learned GRU de-integration; RGB only",
+            build=_build,
+            deintegration="learned",
+            needs_depth=False,
+            train=_train,
+        )
+    ]
