@@ -3,4 +3,4 @@ name: simulated
 preset: scannet_like   # scannet_like (stats of the paper's ScanNet streams) | mild | severe
 seed: 0                # the stream is a deterministic function of ground truth, preset and seed
 fps: null              # frame rate for the preset's seconds; null = the dataset's (30 Hz if unknown)
-params: {}             # per-field overrides of the preset, e.g. posestream.params.lost_per_min=0
+params: {}             # per-field overrides of the preset, e.g. +posestream.params.lost_per_min=0
