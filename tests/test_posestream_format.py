@@ -133,3 +133,14 @@ def test_complete_keeps_a_complete_stream():
     idx = np.arange(3)
     s = PoseStream(issued=idx, frame=idx, poses=np.tile(np.eye(4), (3, 1, 1)))
     assert complete_for_dataset(s, 3) is s
+
+
+def test_bench_posestream_round_trip(capsys):
+    import json
+
+    from livepose.core.cli import main
+
+    assert main(["bench", "posestream", "lines=2000"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["round_trip_exact"] and res["lines"] == 2000
+    assert main(["bench", "posestream", "rows=5"]) == 1
