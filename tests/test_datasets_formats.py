@@ -158,6 +158,13 @@ def test_tum_bad_inputs(tmp_path):
     root = make_tum(tmp_path / "d")
     with pytest.raises(Exception, match=r"fx and fy must be positive"):
         _tum(root, fx=-1.0)
+    (root / "K.txt").write_text("10 0 7.5\n0 10 5.5\n0 0\n")
+    with pytest.raises(DataFormatError, match=r"K\.txt: expected 3x3 camera intrinsics as 3x3 = 9 numbers, got 8"):
+        _tum(root)
+    (root / "K.txt").write_text("12 0 7.5\n0 12 5.5\n0 0 1\n")
+    assert _tum(root)[0].intrinsics[0, 0] == 12.0
+    with pytest.raises(DataFormatError, match=r"cam\.txt: missing file"):
+        _tum(root, intrinsics_file="cam.txt")
 
 
 # ----------------------------------------------------------------------------- 7-scenes

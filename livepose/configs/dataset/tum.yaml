@@ -6,6 +6,7 @@ fx: 525.0                # intrinsics are not in the files: TUM's ROS default; f
 fy: 525.0
 cx: 319.5
 cy: 239.5
+intrinsics_file: null     # a 3x3 K file (relative to root); default: <root>/K.txt when present, else fx/fy/cx/cy
 height: null
 width: null
 depth_scale: 5000.0

@@ -11,8 +11,9 @@ Frames are the rgb images in rgb.txt order that have a depth image within
 associate.py does). The ground-truth pose of a frame is interpolated at its rgb
 timestamp (linear translation, slerp rotation) between the two bracketing samples when
 they are at most ``dataset.max_gt_gap`` seconds apart, else it is invalid (NaN).
-The intrinsics are not in the files: ``dataset.fx/fy/cx/cy`` (default: TUM's ROS default
-525 / 525 / 319.5 / 239.5; use the per-camera values of the TUM site for freiburg1-3).
+TUM ships no intrinsics file: they come from ``dataset.fx/fy/cx/cy`` (default: TUM's ROS
+default 525 / 525 / 319.5 / 239.5; use the per-camera values of the TUM site for
+freiburg1-3), unless the folder has a ``K.txt`` (3x3, or ``dataset.intrinsics_file``).
 """
 
 from __future__ import annotations
@@ -24,9 +25,11 @@ import numpy as np
 
 from livepose.core.datasets.base import Dataset, intrinsics_for_size
 from livepose.core.datasets.io import (
+    check_intrinsics,
     image_size_of,
     plain_config,
     read_depth_png,
+    read_matrix,
     read_rgb,
     require_file,
     requested_size,
@@ -194,8 +197,15 @@ def open_tum(cfg: Any) -> TUMDataset:
     if fx <= 0 or fy <= 0:
         raise ConfigError(f"dataset=tum: fx and fy must be positive, got {fx}, {fy}")
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    root = resolve_root(c, "tum")
+    k_file = c.get("intrinsics_file")
+    k_path = Path(k_file) if k_file else root / "K.txt"
+    if not k_path.is_absolute():
+        k_path = root / k_path
+    if k_file or k_path.is_file():
+        K = check_intrinsics(read_matrix(k_path, 3, 3, "3x3 camera intrinsics"), k_path)
     return TUMDataset(
-        resolve_root(c, "tum"), K, size=requested_size(c),
+        root, K, size=requested_size(c),
         depth_scale=float(c.get("depth_scale") or 5000.0),
         max_dt=float(c.get("max_dt") or 0.02), max_gt_gap=float(c.get("max_gt_gap") or 0.1),
         scene=str(c.get("scene") or ""),
