@@ -1,33 +1,36 @@
 """A SLAM pose-stream simulator: from ground-truth poses to the stream a real-time SLAM
 system (BundleFusion-like) would emit, in the LivePose format.
 
-The model (every random draw comes from one seeded generator, so a stream is a pure
-function of the ground truth, the preset and the seed):
+Every estimate is E_f = o_f e_f G_f j_f (G_f the ground truth, 4x4 camera-to-world):
+a world-frame drift error e_f, an episode error o_f and a camera-frame jitter j_f. Every
+random draw comes from one seeded generator, so a stream is a pure function of the
+ground truth, the preset and the seed.
 
-* **Tracking drift.** Every estimate carries a world-frame error e_f (a small rigid
-  transform, E_f = e_f G_f). The error is a random walk on SE(3) with a bias, driven by
-  motion: each frame adds an increment proportional to its share of the whole path
-  (translation plus a rotation term), so the accumulated drift over a sequence has a
-  preset-defined size in metres whatever the scene's scale, pauses add nothing and fast
-  motion adds more. Rotation drift acts about the current camera centre, as in visual
-  odometry. A per-frame jitter (camera frame) sits on top.
+* **Tracking drift**: a random walk on SE(3) with a bias, driven by motion: each frame
+  adds an increment proportional to its path step in metres (translation plus
+  ``rot_weight_m_per_rad`` per radian of turning) times a smooth log-normal
+  tracking-quality factor, so pauses add nothing and larger scenes drift more. Rotation
+  drift acts about the current camera centre, mostly about "up". The walk reverts to
+  zero over ``drift_relax_m`` of path: re-registration against the map bounds it.
 * **Local refinement** at ``refine_hz`` (about 3 Hz): the frames of the last
   ``refine_window_s`` are re-issued with part of their jitter removed (local bundle
-  adjustment); small updates of recent frames.
-* **Loop closure**: when the camera comes back within ``loop_radius_m`` of a frame
-  issued at least ``loop_min_gap_s`` earlier, looking the same way (``loop_angle_deg``),
-  the error of the current frame is made consistent with the old one and the correction
-  is spread over the frames of the loop in proportion to the path travelled
-  (pose-graph style); every frame of the loop is re-issued.
-* **Lost tracking**: occasional stretches (``lost_per_min`` per minute of video) are
-  issued as non-finite; on relocalisation the lost frames are re-estimated and the
-  tracker resumes with a relocalisation error (a jump that stays until the next loop
-  closure).
-* **Global optimisation** at the last frame: every earlier frame is re-issued close to
-  the ground truth (``final_residual_m``).
+  adjustment): small updates of recent frames.
+* **Loop closure**: when the camera comes back within ``loop_radius_m`` of an earlier
+  frame, looking the same way (``loop_angle_deg``), after ``loop_min_path_m`` of path,
+  the current error is made consistent with the old frame's and the correction is
+  spread over the loop in proportion to the path travelled (pose-graph style); every
+  frame of the loop is re-issued.
+* **Episodes** (their number follows the video's duration): *lost tracking* (frames
+  issued as non-finite; on relocalisation they are re-estimated with a relocalisation
+  error that stays until the track is re-registered ``reloc_fix_s`` later) and *slips*
+  (an error of about ``slip_m`` builds up, holds, and is removed when the track is
+  re-registered); the affected frames are re-issued at each step.
+* **Global optimisation** at the last frame: every frame is re-issued close to the
+  ground truth (``final_residual_m``).
 
-Error increments use the decoupled SE(3) parameterisation (rotation vector about the
-camera centre, translation) which is accurate for the small errors involved.
+Errors use the decoupled SE(3) parameterisation (rotation vector about a centre, then a
+translation), accurate for the small errors involved. See docs/data.md for the presets
+and the statistics they give.
 """
 
 from __future__ import annotations
@@ -193,7 +196,7 @@ def simulate_stream(gt_poses: np.ndarray, params: SimulatorParams | str = "scann
     centres = np.where(has_gt[:, None], G[:, :3, 3], np.nan)
     axes = np.where(has_gt[:, None], G[:, :3, 2], np.nan)
 
-    # path share of every frame step: translation + weighted rotation
+    # path length of every frame step: translation + weighted rotation
     step = np.zeros(N)
     for f in range(1, N):
         if has_gt[f] and has_gt[f - 1]:
