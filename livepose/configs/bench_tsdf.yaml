@@ -12,4 +12,4 @@ tsdf:
   color: true                   # both engines fuse RGB as well
 
 max_frames: null                # null = every frame of the sequence
-repeats: 1                      # timing passes over the frames; the best pass is reported
+repeats: 3                      # interleaved passes; each frame counts with its fastest time

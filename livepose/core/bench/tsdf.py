@@ -8,6 +8,11 @@ and colour. Ours: integrate every frame, extract a mesh, de-integrate every fram
 does too), then ``extract_triangle_mesh``. Both are warmed up first (numba compile,
 Open3D's first call), so steady-state per-frame times are compared.
 
+The engines alternate frame by frame, over ``repeats`` passes; a frame's time is its
+fastest over the passes (Open3D integrates twice per pass, so it gets twice the
+samples), and the figure is the mean over frames. On a shared machine this drops the
+transient load spikes that otherwise swing a run by a factor of two.
+
 Open3D's legacy ``ScalableTSDFVolume`` is not used: in open3d 0.20 it returns empty
 meshes on this data.
 """
@@ -87,7 +92,7 @@ class _Open3D:
 
         self.o3d, self.o3c, self.p, self.block_count = o3d, o3c, p, block_count
         self.grid = self.make()
-        self.touch_s = 0.0
+        self.last_touch_s = 0.0
 
     def make(self):
         o3c, p = self.o3c, self.p
@@ -118,7 +123,7 @@ class _Open3D:
         depth, color, k, extrinsic = item
         t0 = time.perf_counter()
         coords = grid.compute_unique_block_coordinates(depth, k, extrinsic, 1.0, p["max_depth"], p["trunc_voxels"])
-        self.touch_s += time.perf_counter() - t0
+        self.last_touch_s = time.perf_counter() - t0
         if p["color"]:
             grid.integrate(coords, depth, color, k, extrinsic, 1.0, p["max_depth"], p["trunc_voxels"])
         else:
@@ -138,14 +143,18 @@ def _timed(fn, *args) -> float:
 def run_pass(frames, items, ours: _Ours, theirs: _Open3D) -> dict[str, Any]:
     """One pass, both engines interleaved frame by frame so that load spikes on a shared
     machine hit both alike: integrate all; mesh; de-integrate all (ours) while Open3D
-    integrates the same frame into a fresh grid (a second, load-matched reference)."""
+    integrates the same frame into a fresh grid (a second, load-matched reference).
+
+    Returns per-frame seconds (arrays) and per-pass figures."""
     ours.reset()
     theirs.reset()
-    theirs.touch_s = 0.0
-    o_int = t_int = o_deint = t_int2 = 0.0
-    for frame, item in zip(frames, items):
-        o_int += _timed(ours.integrate, frame)
-        t_int += _timed(theirs.integrate, item)
+    n = len(frames)
+    o_int, t_int, o_deint, t_int2 = (np.zeros(n) for _ in range(4))
+    touch = np.zeros((2, n))
+    for i, (frame, item) in enumerate(zip(frames, items)):
+        o_int[i] = _timed(ours.integrate, frame)
+        t_int[i] = _timed(theirs.integrate, item)
+        touch[0, i] = theirs.last_touch_s
     blocks, memory = ours.vol.n_blocks, ours.vol.memory_bytes()
     t0 = time.perf_counter()
     o_faces = ours.mesh_faces()
@@ -155,19 +164,19 @@ def run_pass(frames, items, ours: _Ours, theirs: _Open3D) -> dict[str, Any]:
     t_mesh = time.perf_counter() - t0
     t_blocks = int(theirs.grid.hashmap().size())
     second = theirs.make()
-    for frame, item in zip(frames, items):
-        o_deint += _timed(ours.deintegrate, frame)
-        t_int2 += _timed(theirs.integrate, item, second)
+    for i, (frame, item) in enumerate(zip(frames, items)):
+        o_deint[i] = _timed(ours.deintegrate, frame)
+        t_int2[i] = _timed(theirs.integrate, item, second)
+        touch[1, i] = theirs.last_touch_s
     if ours.vol.n_blocks != 0:
         raise RuntimeError(f"bench tsdf: {ours.vol.n_blocks} blocks left after de-integrating every frame")
-    n = len(frames)
     return {
-        "ours_integrate_ms": 1e3 * o_int / n,
-        "ours_deintegrate_ms": 1e3 * o_deint / n,
+        "ours_integrate": o_int,
+        "ours_deintegrate": o_deint,
+        # both Open3D passes integrate every frame into an empty grid
+        "open3d_integrate": np.stack([t_int, t_int2]),
+        "open3d_touch": touch,
         "ours_mesh_ms": 1e3 * o_mesh,
-        # both Open3D passes integrate every frame into an empty grid: their mean
-        "open3d_integrate_ms": 1e3 * (t_int + t_int2) / (2 * n),
-        "open3d_touch_ms": 1e3 * theirs.touch_s / (2 * n),
         "open3d_mesh_ms": 1e3 * t_mesh,
         "ours_blocks": blocks,
         "open3d_blocks": t_blocks,
@@ -175,6 +184,13 @@ def run_pass(frames, items, ours: _Ours, theirs: _Open3D) -> dict[str, Any]:
         "ours_faces": o_faces,
         "open3d_faces": t_faces,
     }
+
+
+def _per_frame_best_ms(runs: list[dict], key: str) -> float:
+    """Mean over frames of each frame's fastest time over all passes (ms): transient load
+    spikes of a shared machine drop out, for both engines alike."""
+    samples = np.concatenate([np.atleast_2d(r[key]) for r in runs], axis=0)
+    return float(1e3 * samples.min(axis=0).mean())
 
 
 def _best(runs: list[dict], key: str) -> float:
@@ -204,14 +220,14 @@ def main(argv: Sequence[str]) -> int:
     items = [theirs.convert(f) for f in frames]
     theirs.integrate(items[0], theirs.make())  # warm-up
     runs = [run_pass(frames, items, ours, theirs) for _ in range(repeats)]
-    best = {k: min(r[k] for r in runs) for k in runs[0]}
-    o_int, o_deint, o_mesh = best["ours_integrate_ms"], best["ours_deintegrate_ms"], best["ours_mesh_ms"]
-    t_int, t_mesh, t_touch = best["open3d_integrate_ms"], best["open3d_mesh_ms"], best["open3d_touch_ms"]
+    o_int, o_deint = _per_frame_best_ms(runs, "ours_integrate"), _per_frame_best_ms(runs, "ours_deintegrate")
+    t_int, t_touch = _per_frame_best_ms(runs, "open3d_integrate"), _per_frame_best_ms(runs, "open3d_touch")
+    o_mesh, t_mesh = _best(runs, "ours_mesh_ms"), _best(runs, "open3d_mesh_ms")
     h, w = frames[0][0].shape
     print(f"TSDF benchmark: {len(frames)} frames {w}x{h}, voxel {p['voxel_size'] * 100:g} cm, "
           f"trunc {p['trunc_voxels']:g} voxels, blocks of {p['block_size']}^3, max depth {p['max_depth']:g} m, "
           f"colour {'on' if p['color'] else 'off'}; {os.cpu_count()} CPUs ({platform.machine()}); "
-          f"best of {repeats} interleaved passes")
+          f"{repeats} interleaved passes, per frame the fastest")
     print(f"{'':<30}{'livepose':>12}{'Open3D':>12}{'ratio':>8}")
     print(f"{'integrate (ms/frame)':<30}{o_int:>12.2f}{t_int:>12.2f}{o_int / t_int:>8.2f}")
     print(f"{'  Open3D block allocation':<30}{'':>12}{t_touch:>12.2f}")
