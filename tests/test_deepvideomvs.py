@@ -55,8 +55,14 @@ def small_k(h, w, f=None):
 # ----------------------------------------------------------------------------- architecture
 
 
-def test_default_widths_match_the_official_files():
-    net = FusionNet()
+@pytest.fixture(scope="module")
+def official_net():
+    torch.manual_seed(0)
+    return FusionNet().eval()
+
+
+def test_default_widths_match_the_official_files(official_net):
+    net = official_net
     expected = {  # keys, parameters per official file (METHODS.md section 6)
         "feature_extractor": (306, 2_690_152),
         "feature_shrinker": (20, 62_272),
@@ -80,10 +86,11 @@ def test_default_widths_match_the_official_files():
     assert np.allclose(np.diff(1.0 / planes), (4.0 - 0.05) / 63)
 
 
-@pytest.mark.parametrize("widths", [TINY, FusionNetWidths()], ids=["tiny", "official"])
-def test_every_module_output_shape(widths):
+@pytest.mark.parametrize("which", ["tiny", "official"])
+def test_every_module_output_shape(which, request):
     torch.manual_seed(0)
-    net = FusionNet(widths).eval()
+    net = FusionNet(TINY).eval() if which == "tiny" else request.getfixturevalue("official_net")
+    widths = net.widths
     h, w, b = 64, 96, 1
     f, hc, d = widths.fpn_channels, widths.hyper_channels, widths.n_planes
     image = torch.randn(b, 3, h, w)
