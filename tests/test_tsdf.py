@@ -362,3 +362,16 @@ def test_exactness_on_the_hololens_sample(hololens_dir):
     for key in ("tsdf_sum", "weight_sum", "color_sum"):
         np.testing.assert_array_equal(a[key], b[key])
     assert len(vol.extract_mesh().faces) > 1000
+
+
+def test_threaded_and_single_threaded_updates_agree(frames, monkeypatch):
+    from livepose.core.tsdf import volume as volume_module
+
+    monkeypatch.setattr(volume_module, "_N_THREADS", 3)
+    threaded = fuse(frames, range(4))
+    monkeypatch.setattr(volume_module, "_N_THREADS", 1)
+    single = fuse(frames, range(4))
+    a, b = threaded.state_dict(), single.state_dict()
+    assert a["block_coords"].shape[0] > 2 * volume_module._CHUNK_BLOCKS  # several chunks were claimed
+    for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(a[key], b[key])

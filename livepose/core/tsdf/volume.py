@@ -2,7 +2,7 @@
 
 Layout: the scene is cut into cubes of ``block_size``^3 voxels ("blocks"); a Python
 dict maps a block's packed coordinate key to a slot in flat pools (one row per block):
-``tsdf_sum`` (int64), ``weight_sum`` (int32) and optionally ``color_sum`` (int64, RGB).
+``tsdf_sum``, ``weight_sum`` and optionally ``color_sum`` (RGB), all int32 sums.
 Only blocks that some frame's truncation band passed through are allocated, so memory
 follows the observed surface; a block whose weights all return to 0 is freed.
 
@@ -24,7 +24,7 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
-from livepose.core.errors import DataFormatError
+from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.tsdf import _kernels as K_
 
 __all__ = ["TSDFVolume"]
@@ -33,9 +33,12 @@ _FORMAT = "livepose-tsdf/1"
 
 
 def _default_threads() -> int:
+    """Threads per frame update: LIVEPOSE_TSDF_THREADS, else the usable cores (at most 4)."""
     env = os.environ.get("LIVEPOSE_TSDF_THREADS")
     if env:
-        return max(1, int(env))
+        if not env.strip().isdigit() or int(env) < 1:
+            raise ConfigError(f"LIVEPOSE_TSDF_THREADS: expected a positive integer, got {env!r}")
+        return int(env)
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
@@ -54,7 +57,7 @@ def _pool() -> ThreadPoolExecutor:
     global _POOL
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=_N_THREADS, thread_name_prefix="livepose-tsdf")
+            _POOL = ThreadPoolExecutor(max_workers=max(1, _N_THREADS - 1), thread_name_prefix="livepose-tsdf")
         return _POOL
 
 
