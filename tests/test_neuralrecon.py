@@ -222,11 +222,14 @@ def test_registered_as_a_learned_trainable_method_with_shipped_weights():
     spec = get_method("neuralrecon")
     assert spec.deintegration == "learned" and spec.train is not None and not spec.needs_depth
     assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 8 * 2**20
-    parts = spec.build({"name": "neuralrecon", "weights": "default", "model": {}})
+    parts = spec.build({"name": "neuralrecon", "weights": "default", "model": {"z_placement": None, "n_vox": None}})
     assert parts.info["integration"] == "non-linear (features)"
     assert parts.deintegrator is not None
     model = parts.integrator.model
     assert not model.training and model.cfg.image_width % 32 == 0
+    assert model.cfg.z_placement == "floor"  # null overrides keep what the weights were trained with
+    centred = spec.build({"name": "neuralrecon", "model": {"z_placement": "centre", "n_vox": 16}}).integrator.model
+    assert centred.cfg.z_placement == "centre" and centred.cfg.n_vox == 16
 
 
 def test_bad_weights_files_name_the_file(tmp_path):

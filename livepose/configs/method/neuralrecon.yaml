@@ -4,8 +4,10 @@ name: neuralrecon
 weights: default      # a livepose weights file (final.pt of livepose train); default = the shipped small CPU model
 untrained: false      # true: random weights (tests only)
 threads: null         # torch threads at inference; null = leave as is
-model: {}             # inference overrides of the network config stored with the weights,
-                      # e.g. {z_placement: centre} for scenes whose floor is not at z = 0, n_vox, thresholds
+model:               # inference overrides of the network config stored with the weights (null = as trained);
+                     # other NeuralReconConfig fields can be added with +method.model.<field>=...
+  z_placement: null  # floor (z up, floor at z = 0: ScanNet, synthetic) | centre (unknown gravity, e.g. hololens)
+  n_vox: null        # fragment volume side in voxels (multiple of 8)
 train:
   posestream: {name: simulated, preset: scannet_like, seed: 0}   # the dynamic poses the trace is recorded with
   filter: null        # scheduler filter settings for the trace (null = filter/default: 9 keyframes, 0.45 m)

@@ -101,7 +101,7 @@ def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, A
     ``model`` node) may change inference settings such as ``n_vox`` or ``thresholds``.
     ``weights=None`` builds untrained weights (tests only).
     """
-    overrides = dict(overrides or {})
+    overrides = {k: v for k, v in dict(overrides or {}).items() if v is not None}
     if weights is None:
         return NeuralRecon(NeuralReconConfig.from_mapping(overrides)).eval()
     path = Path(weights)
