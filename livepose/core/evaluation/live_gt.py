@@ -16,6 +16,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from livepose.core.errors import ConfigError
 from livepose.core.tsdf import TSDFVolume
 
 __all__ = ["LiveGroundTruth", "selected_frames"]
@@ -56,7 +57,10 @@ class LiveGroundTruth:
         depth_cache_mb: float = 512.0,
     ) -> None:
         if not getattr(dataset, "has_depth", True):
-            raise ValueError(f"live ground truth needs depth, but dataset {getattr(dataset, 'name', dataset)!r} has none")
+            raise ConfigError(
+                f"eval: the live ground truth needs depth, but dataset {getattr(dataset, 'name', dataset)!r} "
+                f"scene {getattr(dataset, 'scene', '')!r} has none; run with eval.enabled=false"
+            )
         self.dataset = dataset
         self.voxel_size = float(voxel_size)
         self.trunc_voxels = float(trunc_voxels)
