@@ -24,12 +24,12 @@ import numpy as np
 
 from livepose.core.tsdf import TSDFVolume
 
-__all__ = ["Camera", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "MeshTrimmer"]
+__all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "MeshTrimmer"]
 
 #: (intrinsics (3, 3), camera-to-world pose (4, 4), (height, width)) of one view
 Camera = tuple[np.ndarray, np.ndarray, tuple[int, int]]
 #: (intrinsics (3, 3), camera-to-world pose (4, 4), rendered depth (H, W)) of a fused view
-Camera_depth = tuple[np.ndarray, np.ndarray, np.ndarray]
+FusedView = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def scaled_camera(K: np.ndarray, hw: tuple[int, int], scale: float) -> tuple[np.ndarray, tuple[int, int]]:
@@ -231,7 +231,7 @@ class MeshTrimmer:
         self.last_timing: dict[str, float] = {}
         self._volume: Optional[TSDFVolume] = None
         #: view key -> (K, pose, rendered depth) currently fused in the incremental volume
-        self._fused: dict[int, Camera_depth] = {}
+        self._fused: dict[int, FusedView] = {}
         self._mesh = None
         self._last_input = None  # the mesh of the last update (to find what changed)
         self._last_keys: Optional[np.ndarray] = None
