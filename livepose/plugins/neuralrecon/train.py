@@ -255,7 +255,8 @@ def train(cfg: Any) -> dict:
 
     method = to_plain(get(cfg, "method")) or {}
     tcfg = dict(method.get("train") or {})
-    model_cfg = NeuralReconConfig.from_mapping({**dict(tcfg.get("model") or {}), **dict(method.get("model") or {})})
+    overrides = {k: v for k, v in dict(method.get("model") or {}).items() if v is not None}
+    model_cfg = NeuralReconConfig.from_mapping({**dict(tcfg.get("model") or {}), **overrides})
     size = (model_cfg.image_height, model_cfg.image_width)
     posestream = dict(tcfg.get("posestream") or {"name": "simulated", "preset": "scannet_like"})
     filter_cfg = tcfg.get("filter")
