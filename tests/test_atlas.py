@@ -253,3 +253,23 @@ def test_official_checkpoint_keys_map_onto_ours(tmp_path):
         read_checkpoint(tmp_path / "bad.ckpt")
     with pytest.raises(DataFormatError, match="not found"):
         read_checkpoint(tmp_path / "missing.ckpt")
+
+
+def test_loss_masks_balance_and_sparsified_voxels():
+    from livepose.plugins.atlas.model import tsdf_loss
+
+    target = torch.ones(1, 1, 2, 2, 4)
+    target[..., 0] = -0.5  # one band voxel per column, three free ones
+    observed = torch.ones_like(target, dtype=torch.bool)
+    pred = torch.ones_like(target)  # perfect on free space, wrong on the band
+    plain, _ = tsdf_loss([pred], [target], [observed])
+    balanced, _ = tsdf_loss([pred], [target], [observed], balance=True)
+    band_err = float((torch.log(torch.tensor(2.0)) + torch.log(torch.tensor(1.5))).item())
+    assert plain.item() == pytest.approx(band_err / 4, rel=1e-5)
+    assert balanced.item() == pytest.approx(band_err / 2, rel=1e-5)
+    none_valid = [torch.zeros_like(observed)]
+    assert tsdf_loss([pred], [target], [observed], valid=none_valid)[0].item() == 0.0
+    # a confident coarse prediction removes the finer voxels under it from the loss
+    coarse = torch.full((1, 1, 1, 1, 2), 1.0)
+    fine_loss = tsdf_loss([coarse, pred], [torch.ones_like(coarse), target], [torch.ones_like(coarse, dtype=torch.bool), observed])[1]
+    assert fine_loss[1] == 0.0

@@ -15,5 +15,14 @@ threads: 1              # torch intra-op threads
 # backbone_width 64, backbone_layers [3,4,6,3], fpn_channels 256, channels [32,64,128,256],
 # layers_down [1,2,3,4], layers_up [3,2,1], voxel_size 0.04, image_size [640,480].
 model: null
-# Atlas's own training keys (`livepose train method=atlas`); see docs/atlas.md for the shipped run.
-train: {}             # gt_stride, frames_per_sample, window, crop, val_samples (see train.py)
+# Atlas's own training keys (`livepose train method=atlas`; common keys: configs/train.yaml).
+# The shipped run is in docs/atlas.md.
+train:
+  gt_stride: 2           # every n-th loaded frame is fused into the ground-truth TSDFs
+  frames_per_sample: 8   # frames back-projected per sample
+  window: 60             # ... drawn from this many consecutive loaded frames
+  crop: [40, 40, 32]     # sample crop in finest voxels (multiples of 8)
+  val_samples: 4         # samples per validation scene
+  balance: true          # loss: band and free space weighted equally (livepose deviation, see docs)
+  mask_unseen: true      # loss: only voxels that got features from the sample's frames
+  init: null             # start from these weights (a livepose final.pt)

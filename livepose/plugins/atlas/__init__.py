@@ -1,8 +1,34 @@
-"""The `atlas` method plugin (not implemented yet: registers nothing)."""
+"""The `atlas` method plugin: Atlas (Murez et al. 2020) with exact linear de-integration.
 
-from livepose import hookimpl
+2D features are back-projected into a sparse voxel grid as a running SUM and COUNT
+(Avg+); a stale bundle's features are subtracted exactly (Avg-), and the 3D network
+re-predicts the TSDF only around what changed. See docs/atlas.md.
+"""
+
+from livepose import MethodSpec, hookimpl
+
+
+def _build(cfg):
+    from livepose.plugins.atlas.method import build
+
+    return build(cfg)
+
+
+def _train(cfg):
+    from livepose.plugins.atlas.train import train
+
+    return train(cfg)
 
 
 @hookimpl
 def register_methods():
-    return []
+    return [
+        MethodSpec(
+            name="atlas",
+            description="Atlas: back-projected 2D features averaged in a voxel grid, 3D CNN to TSDF; exact de-integration",
+            build=_build,
+            deintegration="exact",
+            needs_depth=False,
+            train=_train,
+        )
+    ]

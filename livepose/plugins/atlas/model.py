@@ -362,7 +362,11 @@ def log_transform(x: torch.Tensor, shift: float = 1.0) -> torch.Tensor:
 
 
 def tsdf_loss(
-    preds: Sequence[torch.Tensor], targets: Sequence[torch.Tensor], observed: Sequence[torch.Tensor]
+    preds: Sequence[torch.Tensor],
+    targets: Sequence[torch.Tensor],
+    observed: Sequence[torch.Tensor],
+    balance: bool = False,
+    valid: Optional[Sequence[torch.Tensor]] = None,
 ) -> tuple[torch.Tensor, list[float]]:
     """Atlas's multi-scale loss: L1 on log-TSDF over observed voxels and fully unobserved
     z-columns, at finer scales only where the coarser prediction is not sparsified away.
@@ -370,20 +374,32 @@ def tsdf_loss(
     preds/targets: (B, 1, X_k, Y_k, Z_k) coarse to fine, livepose sign; observed: bool of
     the same shapes (the original reads "observed" off its sign convention, target < 1;
     livepose's sign makes free space and unobserved both +1, so it is passed in).
+    ``balance``: average the mean over the truncation band (|target| < 1) and the mean
+    over the rest, instead of one mean over all voxels. Free space outnumbers the band
+    by far; in a few hundred CPU steps the plain mean teaches "everything is empty"
+    (and the coarse head then sparsifies every finer voxel away), so the reduced model
+    trains with it on (a livepose deviation; the original trains with it off).
+    ``valid``: optional bool masks ANDed in last (livepose: voxels that got features).
     Returns the summed loss and the per-scale values.
     """
     total = preds[0].new_zeros(())
     per_scale: list[float] = []
     prev_pred = None
-    for pred, trgt, obs in zip(preds, targets, observed):
+    for i, (pred, trgt, obs) in enumerate(zip(preds, targets, observed)):
         mask = obs | (~obs).all(dim=-1, keepdim=True)
+        if valid is not None:
+            mask = mask & valid[i]
         if prev_pred is not None:
             keep = F.interpolate(prev_pred.detach(), size=pred.shape[-3:], mode="nearest").abs() < SPARSE_THRESHOLD
             mask = mask & keep
-        if mask.any():
-            loss = F.l1_loss(log_transform(pred[mask]), log_transform(trgt[mask]))
+        err = (log_transform(pred) - log_transform(trgt)).abs()
+        if balance:
+            band = mask & (trgt.abs() < 1)
+            rest = mask & ~band
+            parts = [err[m].mean() for m in (band, rest) if m.any()]
+            loss = sum(parts) / len(parts) if parts else pred.sum() * 0.0
         else:
-            loss = pred.sum() * 0.0
+            loss = err[mask].mean() if mask.any() else pred.sum() * 0.0
         total = total + loss
         per_scale.append(float(loss.detach()))
         prev_pred = pred

@@ -37,6 +37,9 @@ DEFAULT_TRAIN = {
     "window": 60,  # a sample's frames come from this many consecutive loaded frames
     "crop": [40, 40, 32],  # finest voxels; multiples of the block size
     "val_samples": 4,
+    "balance": True,  # balance truncation band vs free space in the loss (see model.tsdf_loss)
+    "mask_unseen": True,  # score only voxels that got features from the sample's frames
+    "init": None,  # start from these weights (a livepose final.pt) instead of random
 }
 
 
@@ -178,7 +181,8 @@ def sample_batches(scenes: Sequence[SceneData], params: Mapping[str, Any], rng: 
         centre = np.round(look.mean(axis=0) / params["voxel_size"]).astype(np.int64) - scene.origin
         lo = centre - crop_dims // 2 + rng.integers(-1, 2, 3) * block
         lo = np.clip((lo // block) * block, 0, dims - crop_dims)
-        yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims}
+        yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims,
+               "balance": bool(params.get("balance", False)), "mask_unseen": bool(params.get("mask_unseen", False))}
 
 
 def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -187,14 +191,17 @@ def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, 
     idx, lo, dims = batch["frames"], batch["lo"], batch["dims"]
     mean, counts = backproject_dense(net, scene.images[idx], scene.k_feat, scene.poses[idx], scene.origin + lo, dims)
     preds = net.forward3d(mean[None])
-    targets, masks = [], []
+    targets, masks, valid = [], [], []
     n_scales = len(preds)
+    seen = (counts > 0).float()[None, None]
     for s in range(n_scales):
         f = 2 ** (n_scales - 1 - s)
         sl = tuple(slice(int(lo[d]) // f, (int(lo[d]) + int(dims[d])) // f) for d in range(3))
         targets.append(scene.tsdf[s][sl][None, None])
         masks.append(scene.observed[s][sl][None, None])
-    loss, per_scale = tsdf_loss(preds, targets, masks)
+        valid.append(torch.nn.functional.max_pool3d(seen, f) > 0 if f > 1 else seen > 0)
+    loss, per_scale = tsdf_loss(preds, targets, masks, balance=bool(batch.get("balance", False)),
+                                valid=valid if batch.get("mask_unseen", False) else None)
     return loss, {f"loss_s{s}": v for s, v in enumerate(per_scale)}
 
 
@@ -259,6 +266,11 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     prep_s = time.monotonic() - t0
     torch.manual_seed(optim["seed"])
     net = AtlasNet(model_cfg)
+    if params.get("init"):
+        from livepose.plugins.atlas.method import load_network
+
+        init_net, _ = load_network(params["init"], model_cfg.to_dict())
+        net.load_state_dict(init_net.state_dict())
 
     def make_batches(split: str, rng: np.random.Generator):
         return sample_batches(scenes, params, rng)
