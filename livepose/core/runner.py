@@ -109,6 +109,12 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
 
+    max_frames = get(cfg, "max_frames")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise ConfigError(f"max_frames: expected null or an integer >= 1, got {max_frames!r}")
+    resume = get(cfg, "resume")
+    if resume:
+        _resume_path(resume)  # fail before any data is read
     for group in ("dataset", "posestream", "method", "strategy"):
         if not get(cfg, f"{group}.name"):
             raise ConfigError(f"{group}.name is missing: pick one with {group}=<name>")
@@ -123,12 +129,7 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     parts.info.setdefault("name", method_name)
     session = OnlineSession(parts, strategy, get(cfg, "filter"))
 
-    n = len(dataset)
-    max_frames = get(cfg, "max_frames")
-    if max_frames is not None:
-        if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
-            raise ConfigError(f"max_frames: expected null or an integer >= 1, got {max_frames!r}")
-        n = min(n, max_frames)
+    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     estimates = _estimates_by_step(stream, n)
     if get(cfg, "warmup", True):
         _warm_up(parts, dataset, estimates, n)
@@ -139,7 +140,6 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     rows: list[dict[str, Any]] = []
     start_t = 0
     wall_before = 0.0
-    resume = get(cfg, "resume")
     if resume:
         import torch
 
