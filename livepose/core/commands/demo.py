@@ -39,5 +39,6 @@ def main(argv: list[str]) -> int:
             rows.append(json.loads(path.read_text()))
     print(f"\nlivepose demo: rgbd on the synthetic scene, simulated SLAM stream ({sweep_dir})\n")
     print(format_table(rows))
-    print("\nF-score and Chamfer are means over the checkpoints (every time step a bundle was integrated).")
+    print("\nMetrics are means over the checkpoints: the time steps at which the scheduler issued a bundle")
+    print("(new, update, or an update no_updates ignores), the same steps for every strategy.")
     return 0 if len(rows) == len(DEMO_STRATEGIES) else 1
