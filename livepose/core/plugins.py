@@ -127,7 +127,8 @@ def get(kind: str, name: str) -> Any:
     reg = registry(kind)
     if name not in reg:
         installed = ", ".join(sorted(reg)) or "(none)"
-        raise UnknownNameError(f"unknown {kind} {name!r}; installed {kind}s: {installed}")
+        plural = {"strategy": "strategies"}.get(kind, kind + "s")
+        raise UnknownNameError(f"unknown {kind} {name!r}; installed {plural}: {installed}")
     return reg[name].spec
 
 
