@@ -246,7 +246,7 @@ def fit(
             result = loss_fn(model, batch)
             loss, extra = (result if isinstance(result, tuple) else (result, {}))
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"train: loss became {float(loss)} at step {step + 1}")
+                raise FloatingPointError(f"train: loss became {float(loss.detach())} at step {step + 1}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
