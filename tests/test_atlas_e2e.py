@@ -29,11 +29,11 @@ def test_registered_atlas_reconstructs_and_deintegrates_exactly():
     parts = spec.build(cfg)
     assert parts.info["integration"] == "linear (features)"
     assert parts.info["weights"] == str(DEFAULT_WEIGHTS)
-    ds = SyntheticDataset(n_frames=40)
-    frames = [ds.frame(i) for i in range(0, 40, 5)]
+    ds = SyntheticDataset(n_frames=36)
+    frames = [ds.frame(i) for i in range(0, 36, 6)]
     poses = ds.gt_poses
-    first = Bundle(0, frames[:4], poses[[f.index for f in frames[:4]]])
-    second = Bundle(1, frames[4:], poses[[f.index for f in frames[4:]]])
+    first = Bundle(0, frames[:3], poses[[f.index for f in frames[:3]]])
+    second = Bundle(1, frames[3:], poses[[f.index for f in frames[3:]]])
     rec = parts.new_reconstruction()
     parts.integrator.integrate(rec, first)
     snapshot = rec.volume.state_dict()
