@@ -375,3 +375,71 @@ def test_threaded_and_single_threaded_updates_agree(frames, monkeypatch):
     assert a["block_coords"].shape[0] > 2 * volume_module._CHUNK_BLOCKS  # several chunks were claimed
     for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
         np.testing.assert_array_equal(a[key], b[key])
+
+
+# ----------------------------------------------------------------------------- incremental meshes
+
+
+def assert_same_mesh(a, b) -> None:
+    """Array-for-array equality: same vertices, faces and colours in the same order."""
+    np.testing.assert_array_equal(np.asarray(a.vertices), np.asarray(b.vertices))
+    np.testing.assert_array_equal(np.asarray(a.faces), np.asarray(b.faces))
+    ca, cb = a.visual.vertex_colors, b.visual.vertex_colors
+    np.testing.assert_array_equal(np.asarray(ca), np.asarray(cb))
+
+
+@pytest.mark.parametrize("color,block_size", [(True, 2), (False, 8)])
+@pytest.mark.parametrize("seed", [4, 5])
+def test_incremental_mesh_equals_a_from_scratch_extraction(frames, seed, color, block_size):
+    """Random integrate / deintegrate sequences, meshing in between: the cached, incremental
+    mesh is identical to meshing every chunk again and to the mesh of a volume fused from
+    scratch with the frames left (in another order)."""
+    from livepose.core.tsdf.mesh import extract_mesh
+
+    rng = np.random.default_rng(seed)
+    vol = new_volume(color=color, block_size=block_size)
+    inside: list[int] = []
+    partial_seen = False
+    for step in range(10):
+        out = [i for i in range(len(frames)) if i not in inside]
+        for _ in range(int(rng.integers(1, 3))):
+            if inside and (not out or rng.random() < 0.4):
+                i = inside.pop(int(rng.integers(len(inside))))
+                d, c, p = frames[i]
+                vol.deintegrate(d, K, p, color=c if color else None)
+            elif out:
+                i = out.pop(int(rng.integers(len(out))))
+                d, c, p = frames[i]
+                vol.integrate(d, K, p, color=c if color else None)
+                inside.append(i)
+        mesh = vol.extract_mesh()
+        stats = vol.last_mesh_stats
+        partial_seen |= 0 < stats["n_meshed"] < stats["n_chunks"]
+        assert_same_mesh(mesh, extract_mesh(vol, incremental=False))
+        scratch = new_volume(color=color, block_size=block_size)
+        for i in sorted(inside, reverse=True):
+            d, c, p = frames[i]
+            scratch.integrate(d, K, p, color=c if color else None)
+        assert_same_mesh(mesh, scratch.extract_mesh())
+    if block_size == 2:  # 40 cm chunks: frames touch only some of them
+        assert partial_seen  # some extraction really re-meshed only part of the chunks
+
+
+def test_incremental_mesh_after_copy_load_and_no_change(frames):
+    vol = fuse(frames, [0, 1, 2])
+    first = vol.extract_mesh()
+    again = vol.extract_mesh()
+    assert vol.last_mesh_stats["n_meshed"] == 0  # nothing changed: every piece comes from the cache
+    assert_same_mesh(first, again)
+    twin = vol.copy()
+    d, c, p = frames[3]
+    vol.integrate(d, K, p, color=c)
+    assert_same_mesh(twin.extract_mesh(), first)  # the copy's cache is not the original's
+    twin.load_state_dict(vol.state_dict())
+    assert_same_mesh(twin.extract_mesh(), vol.extract_mesh())
+    vol.deintegrate(d, K, p, color=c)
+    assert_same_mesh(vol.extract_mesh(), first)
+    for i in (0, 1, 2):
+        d, c, p = frames[i]
+        vol.deintegrate(d, K, p, color=c)
+    assert len(vol.extract_mesh().faces) == 0

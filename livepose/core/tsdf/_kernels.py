@@ -267,3 +267,52 @@ def dense_chunk(rows, places, tsdf_blocks, observed_blocks, block_size, chunk):
                     if lo < 0.0 and hi >= 0.0:
                         crossing = True
     return tsdf, mask, crossing
+
+
+@njit(cache=True, nogil=True)
+def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size, chunk):
+    """:func:`dense_chunk` read straight from the integer sums of the member blocks.
+
+    ``member_slots`` (n,) are pool slots, ``places`` (n, 3) their block offsets inside
+    the chunk. The read-out is :func:`read_tsdf`'s (same arithmetic, so the same
+    float32 values); reading only a chunk's own blocks lets an incremental extraction
+    touch only the chunks that changed.
+    """
+    B = block_size
+    n = chunk * B + 1
+    tsdf = np.ones((n, n, n), dtype=np.float32)
+    obs = np.zeros((n, n, n), dtype=np.bool_)
+    for r in range(member_slots.shape[0]):
+        s = member_slots[r]
+        sa = places[r, 0] * B
+        sb = places[r, 1] * B
+        sc = places[r, 2] * B
+        for a in range(min(B, n - sa)):
+            for b in range(min(B, n - sb)):
+                for c in range(min(B, n - sc)):
+                    i = (a * B + b) * B + c
+                    w = weight_sum[s, i]
+                    if w > 0:
+                        tsdf[sa + a, sb + b, sc + c] = np.float32(tsdf_sum[s, i] / (w * np.float64(DIST_SCALE)))
+                        obs[sa + a, sb + b, sc + c] = True
+    mask = np.zeros((n, n, n), dtype=np.bool_)
+    crossing = False
+    for a in range(n - 1):
+        for b in range(n - 1):
+            for c in range(n - 1):
+                ok = True
+                lo = np.float32(1.0)
+                hi = np.float32(-1.0)
+                for da in range(2):
+                    for db in range(2):
+                        for dc in range(2):
+                            if not obs[a + da, b + db, c + dc]:
+                                ok = False
+                            v = tsdf[a + da, b + db, c + dc]
+                            lo = min(lo, v)
+                            hi = max(hi, v)
+                if ok:
+                    mask[a + 1, b + 1, c + 1] = True
+                    if lo < 0.0 and hi >= 0.0:
+                        crossing = True
+    return tsdf, mask, crossing

@@ -75,48 +75,118 @@ def _vertex_colors(volume, keys: np.ndarray, slots: np.ndarray, vertices_vox: np
     return np.concatenate([rgb8, np.full((rgb8.shape[0], 1), 255, np.uint8)], 1)
 
 
-def extract_mesh(volume, chunk: int = CHUNK):
+def dirty_chunk_keys(block_keys: np.ndarray, chunk: int = CHUNK) -> np.ndarray:
+    """Sorted unique keys of the chunks whose mesh piece may depend on the blocks ``block_keys``.
+
+    A block belongs to its own chunk and, when it lies on the chunk's low face along some
+    axes, to the neighbour layers of the chunks below along those axes (the mirror of
+    :func:`_chunk_members`), so those are the chunks to mesh again when it changed.
+    """
+    if block_keys.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    coords = K_.unpack_keys(np.unique(block_keys))
+    own = np.floor_divide(coords, chunk)
+    place = coords - own * chunk
+    out = [K_.pack_keys(own)]
+    for e in [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)][1:]:
+        e = np.asarray(e)
+        sel = np.all((place == 0) | (e == 0), axis=1)
+        if sel.any():
+            out.append(K_.pack_keys(own[sel] - e))
+    return np.unique(np.concatenate(out))
+
+
+def _mesh_chunk(volume, member_slots: np.ndarray, places: np.ndarray, origin_vox: np.ndarray, chunk: int):
+    """Marching cubes of one chunk: (vertices (V, 3) float64 in voxel units, faces (F, 3)), or None."""
+    from skimage.measure import marching_cubes
+
+    tsdf, mask, crossing = K_.dense_chunk_from_sums(
+        member_slots, places, volume._tsdf_sum, volume._weight_sum, volume.block_size, chunk
+    )
+    if not crossing:
+        return None
+    try:
+        verts, faces, _, _ = marching_cubes(tsdf, level=0.0, mask=mask, allow_degenerate=False)
+    except (ValueError, RuntimeError):  # no crossing inside the masked cubes
+        return None
+    if faces.shape[0] == 0:
+        return None
+    return verts.astype(np.float64) + origin_vox, faces
+
+
+def extract_mesh(volume, chunk: int = CHUNK, incremental: bool = True):
     """The zero level set of ``volume`` as a ``trimesh.Trimesh`` in world metres.
 
     Faces are wound so that normals point to the positive (free, camera) side.
     Vertex colours (RGBA uint8) when the volume has colour.
+
+    Incremental (``incremental`` and the default ``chunk``): the volume keeps the mesh
+    piece (and vertex colours) of every chunk from the previous extraction and the keys of
+    the blocks that integrate / deintegrate touched since; only the chunks that depend on
+    a touched block (:func:`dirty_chunk_keys`) are meshed again. A piece is a pure
+    function of its chunk's blocks and the pieces are assembled in chunk-key order, so
+    the mesh is identical, array for array, to a from-scratch extraction.
     """
     import trimesh
-    from skimage.measure import marching_cubes
 
+    use_cache = incremental and chunk == CHUNK
+    old_cache = volume._mesh_cache if use_cache else None
+    dirty = volume._take_dirty_keys() if use_cache else None
+    if use_cache:
+        volume._mesh_cache = None  # until this extraction completes
     keys, slots = volume._sorted_slots()
     if slots.size == 0:
+        if use_cache:
+            volume._mesh_cache = {}
         return _empty_mesh()
     B = volume.block_size
-    tsdf_all, observed_all = K_.read_tsdf(slots, volume._tsdf_sum, volume._weight_sum)
-    tsdf_all = tsdf_all.reshape(-1, B, B, B)
-    observed_all = observed_all.reshape(-1, B, B, B)
     chunk_ids, start, rows, places = _chunk_members(volume._coords[slots], chunk)
-
-    all_v, all_f = [], []
-    n_vertices = 0
-    for i in range(chunk_ids.shape[0]):
+    chunk_keys = K_.pack_keys(chunk_ids)
+    # a chunk with only neighbour layers has no cube with all 8 corners: it is never meshed
+    own_block = np.all(places < chunk, axis=1)
+    has_own = np.add.reduceat(own_block.astype(np.int64), start[:-1]) > 0
+    if old_cache is None:
+        redo = has_own
+    else:
+        known = np.fromiter((k in old_cache for k in chunk_keys.tolist()), dtype=bool, count=chunk_keys.shape[0])
+        redo = has_own & (~known | np.isin(chunk_keys, dirty_chunk_keys(dirty, chunk)))
+    with_color = volume._color_sum is not None
+    new_pieces: dict[int, tuple] = {}
+    for i in np.flatnonzero(redo).tolist():
         a, b = start[i], start[i + 1]
-        if not np.any(np.all(places[a:b] < chunk, axis=1)):
-            continue  # only neighbour layers: no cube of this chunk has all corners
-        tsdf, mask, crossing = K_.dense_chunk(rows[a:b], places[a:b], tsdf_all, observed_all, B, chunk)
-        if not crossing:
+        new_pieces[int(chunk_keys[i])] = _mesh_chunk(volume, slots[rows[a:b]], places[a:b], chunk_ids[i] * chunk * B, chunk)
+    if with_color:
+        made = [k for k, p in new_pieces.items() if p is not None]
+        if made:
+            colors = _vertex_colors(volume, keys, slots, np.concatenate([new_pieces[k][0] for k in made]))
+            ends = np.cumsum([new_pieces[k][0].shape[0] for k in made])
+            for k, c in zip(made, np.split(colors, ends[:-1])):
+                new_pieces[k] = new_pieces[k] + (c,)
+
+    cache: dict[int, tuple] = {}
+    all_v, all_f, all_c = [], [], []
+    n_vertices = 0
+    for i, key in enumerate(chunk_keys.tolist()):
+        if not has_own[i]:
             continue
-        try:
-            verts, faces, _, _ = marching_cubes(tsdf, level=0.0, mask=mask, allow_degenerate=False)
-        except (ValueError, RuntimeError):  # no crossing inside the masked cubes
+        piece = new_pieces[key] if redo[i] else old_cache[key]
+        cache[key] = piece
+        if piece is None:
             continue
-        if faces.shape[0] == 0:
-            continue
-        all_v.append(verts.astype(np.float64) + chunk_ids[i] * chunk * B)
-        all_f.append(faces + n_vertices)
-        n_vertices += verts.shape[0]
+        all_v.append(piece[0])
+        all_f.append(piece[1] + n_vertices)
+        if with_color:
+            all_c.append(piece[2])
+        n_vertices += piece[0].shape[0]
+    if use_cache:
+        volume._mesh_cache = cache
+    volume.last_mesh_stats = {"n_chunks": int(has_own.sum()), "n_meshed": int(redo.sum())}
 
     if not all_v:
         return _empty_mesh()
     vertices_vox = np.concatenate(all_v)
     faces = np.concatenate(all_f).astype(np.int64)
-    colors = _vertex_colors(volume, keys, slots, vertices_vox) if volume._color_sum is not None else None
+    colors = np.concatenate(all_c) if with_color else None
     mesh = trimesh.Trimesh(vertices_vox * volume.voxel_size, faces, vertex_colors=colors, process=False)
     mesh.merge_vertices()  # vertices on chunk faces were made by both chunks
     return mesh

@@ -189,6 +189,10 @@ class TSDFVolume:
         self._weight_sum = np.zeros((capacity, m), dtype=np.int32)
         self._color_sum = np.zeros((capacity, m, 3), dtype=np.int32) if self.color else None
         self._free: list[int] = list(range(capacity - 1, -1, -1))
+        #: incremental meshing (livepose.core.tsdf.mesh): chunk key -> mesh piece of the
+        #: last extraction (None: none yet), and the block keys touched since
+        self._mesh_cache: Optional[dict[int, tuple]] = None
+        self._dirty_keys: list[np.ndarray] = []
 
     def _grow(self, needed: int) -> None:
         old = self._coords.shape[0]
@@ -205,6 +209,16 @@ class TSDFVolume:
         if self._color_sum is not None:
             self._color_sum = grow(self._color_sum)
         self._free.extend(range(new - 1, old - 1, -1))
+
+    def _mark_dirty(self, keys: np.ndarray) -> None:
+        """Remember blocks whose sums may change (only needed once a mesh is cached)."""
+        if self._mesh_cache is not None:
+            self._dirty_keys.append(keys)
+
+    def _take_dirty_keys(self) -> np.ndarray:
+        """The block keys touched since the last mesh extraction (and forget them)."""
+        keys, self._dirty_keys = self._dirty_keys, []
+        return np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
 
     def _release(self, keys: list[int], slots: np.ndarray) -> None:
         """Forget blocks (their sums are already all zero)."""
@@ -293,6 +307,7 @@ class TSDFVolume:
         keys = self._touched_keys(d, k, p)
         if keys.size == 0:
             return
+        self._mark_dirty(keys)
         key_list = keys.tolist()
         index = self._index
         slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
@@ -336,6 +351,7 @@ class TSDFVolume:
         keys = self._touched_keys(d, k, p)
         if keys.size == 0:
             return
+        self._mark_dirty(keys)
         key_list = keys.tolist()
         index = self._index
         slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
@@ -413,6 +429,8 @@ class TSDFVolume:
 
         A cube is meshed only when all 8 of its corner voxels are observed, so no face
         lies on the boundary of unobserved space. Vertex colours when ``color=True``.
+        Incremental: only the chunks that integrate / deintegrate touched since the last
+        call are meshed again; the result is identical to meshing everything.
         """
         from livepose.core.tsdf.mesh import extract_mesh
 
@@ -439,6 +457,9 @@ class TSDFVolume:
         out._weight_sum = self._weight_sum.copy()
         out._color_sum = None if self._color_sum is None else self._color_sum.copy()
         out._free = list(self._free)
+        # the pieces are never modified in place, so the copy may share them
+        out._mesh_cache = None if self._mesh_cache is None else dict(self._mesh_cache)
+        out._dirty_keys = list(self._dirty_keys)
         return out
 
     def state_dict(self) -> dict[str, Any]:
