@@ -35,3 +35,15 @@ def test_hololens_prediction_from_gt_depth_scores_perfectly(hololens_dir):
     bad = OnlineEvaluator({"stride": 4}, ds).checkpoint(n - 1, pred.extract_mesh(), moved)
     assert bad["fscore"] < 0.5 * row["fscore"]
     assert np.isfinite([bad[k] for k in ("acc", "comp", "chamfer")]).all()
+
+
+@pytest.mark.parametrize("size", [(None, None), (180, 270)])
+def test_depth_reader_matches_frame_without_rgb(hololens_dir, size):
+    """Dataset.depth (the live GT's reader, no RGB decoding) gives frame()'s depth and intrinsics."""
+    ds = open_dataset({"name": "dvmvs", "root": str(hololens_dir), "scene": "hololens-000", "height": size[0], "width": size[1], "depth_scale": 1000.0})
+    for i in (0, 7, len(ds) - 1):
+        depth, K = ds.depth(i)
+        f = ds.frame(i)
+        assert depth.dtype == f.depth.dtype and depth.shape == f.depth.shape
+        np.testing.assert_array_equal(depth, f.depth)
+        np.testing.assert_array_equal(K, f.intrinsics)

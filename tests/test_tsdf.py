@@ -443,3 +443,39 @@ def test_incremental_mesh_after_copy_load_and_no_change(frames):
         d, c, p = frames[i]
         vol.deintegrate(d, K, p, color=c)
     assert len(vol.extract_mesh().faces) == 0
+
+
+def _trimesh_merged(vertices, faces):
+    import trimesh
+
+    m = trimesh.Trimesh(vertices, faces, process=False)
+    m.merge_vertices()
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+@pytest.mark.parametrize("collide", [False, True])
+def test_vertex_merge_is_trimeshs(frames, monkeypatch, collide):
+    """merge_duplicate_vertices keeps exactly the vertices and faces trimesh's merge_vertices
+    leaves: on the unmerged chunk pieces of a real volume and on random points with exact
+    duplicates, near duplicates (below and above the merge tolerance) and unreferenced
+    vertices; with every hash colliding it falls back to trimesh's grouping."""
+    from livepose.core.tsdf import mesh as mesh_mod
+
+    if collide:
+        monkeypatch.setattr(mesh_mod, "_mix", lambda x: np.zeros_like(x))
+    vol = fuse(frames, [0, 3, 5], new_volume(block_size=4))
+    vol.extract_mesh()
+    pieces = [p for p in vol._mesh_cache.values() if p is not None]
+    offsets = np.cumsum([0] + [len(p[0]) for p in pieces])
+    v = np.concatenate([p[0] for p in pieces]) * vol.voxel_size
+    f = np.concatenate([p[1] + o for p, o in zip(pieces, offsets)])
+    rng = np.random.default_rng(0)
+    r = rng.uniform(-3, 3, (300, 3))
+    r = np.concatenate([r, r[:50], r[50:80] + 3e-10, r[80:90] + 1e-6, rng.uniform(-3, 3, (20, 3))])
+    rf = rng.integers(0, len(r) - 20, (400, 3))  # the last 20 vertices stay unreferenced
+    for verts, faces in ((v, f), (r, rf)):
+        mask, inverse = mesh_mod.merge_duplicate_vertices(verts, faces)
+        ref_v, ref_f = _trimesh_merged(verts, faces)
+        assert len(mask) < len(verts)  # there were duplicates to merge
+        np.testing.assert_array_equal(verts[mask], ref_v)
+        np.testing.assert_array_equal(inverse[faces], ref_f)

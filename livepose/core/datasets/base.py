@@ -32,6 +32,16 @@ class Dataset(abc.ABC):
         metres float32 (H, W) with 0 = invalid (or None), intrinsics (3, 3) for that size,
         ground-truth pose (4, 4 camera-to-world, metres, OpenCV axes; non-finite = invalid)."""
 
+    def depth(self, index: int) -> tuple[Optional[np.ndarray], np.ndarray]:
+        """Depth (H, W) float32 metres (0 = invalid; None without depth) and the (3, 3)
+        intrinsics of frame ``index``: what :meth:`frame` returns for them.
+
+        For readers that need no colour (the live ground truth): a dataset may override
+        it to skip decoding the RGB image; this default reads the whole frame.
+        """
+        f = self.frame(index)
+        return f.depth, f.intrinsics
+
     @property
     @abc.abstractmethod
     def gt_poses(self) -> np.ndarray:

@@ -101,6 +101,14 @@ class DVMVSDataset(Dataset):
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(), name=path.stem)
 
 
+    def depth(self, index: int) -> tuple[Optional[np.ndarray], np.ndarray]:
+        """Frame ``index``'s depth and intrinsics as :meth:`frame` gives them, without decoding the RGB image."""
+        if self._depths is None:
+            return None, self._K.copy()
+        depth = resize_depth(read_depth_png(self._depths[index], self.depth_scale), self._hw)
+        return depth, self._K.copy()
+
+
 def open_dvmvs(cfg: Any) -> DVMVSDataset:
     """``dataset=dvmvs``: keys root (required), height/width (optional resize), depth_scale."""
     c = plain_config(cfg)

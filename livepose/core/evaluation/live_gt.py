@@ -39,8 +39,9 @@ class LiveGroundTruth:
     """The live GT volume of one scene, updated at each checkpoint.
 
     Args:
-        dataset: a livepose ``Dataset``; ``dataset.frame(i).depth`` (H, W) float32 metres
-            (0 = invalid) and ``.intrinsics`` (3, 3) are read lazily and cached.
+        dataset: a livepose ``Dataset``; ``dataset.depth(i)`` (H, W) float32 metres
+            (0 = invalid) and (3, 3) intrinsics (``dataset.frame(i)`` for objects
+            without ``depth``) are read lazily and cached.
         voxel_size, trunc_voxels, max_depth: the TSDF parameters (4 cm, 3 voxels, 3 m).
         stride: use every ``stride``-th frame (0, stride, 2 stride ...).
         depth_cache_mb: the GT depths kept in memory to avoid re-reading files on
@@ -88,10 +89,15 @@ class LiveGroundTruth:
         hit = self._cache.get(index)
         if hit is not None:
             return hit
-        frame = self.dataset.frame(int(index))
-        if frame.depth is None:
-            raise ValueError(f"live ground truth: frame {index} ({frame.name or 'unnamed'}) of {getattr(self.dataset, 'scene', '')!r} has no depth")
-        item = (np.asarray(frame.depth, dtype=np.float32), np.asarray(frame.intrinsics, dtype=np.float64))
+        read = getattr(self.dataset, "depth", None)
+        if callable(read):  # Dataset.depth: no RGB decoding where the reader can skip it
+            depth, K = read(int(index))
+        else:  # a duck-typed dataset with only frame()
+            frame = self.dataset.frame(int(index))
+            depth, K = frame.depth, frame.intrinsics
+        if depth is None:
+            raise ValueError(f"live ground truth: frame {index} of {getattr(self.dataset, 'scene', '')!r} has no depth")
+        item = (np.asarray(depth, dtype=np.float32), np.asarray(K, dtype=np.float64))
         size = item[0].nbytes
         if self._cache_bytes + size <= self._cache_limit:
             self._cache[index] = item

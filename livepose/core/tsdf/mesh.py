@@ -114,6 +114,50 @@ def _mesh_chunk(volume, member_slots: np.ndarray, places: np.ndarray, origin_vox
     return verts.astype(np.float64) + origin_vox, faces
 
 
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    x = x ^ (x >> np.uint64(30))
+    x = x * _M1
+    x = x ^ (x >> np.uint64(27))
+    x = x * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (V',) int64, inverse (V,) int64) of ``trimesh.Trimesh.merge_vertices``, computed faster.
+
+    The same rule as trimesh (positions rounded to ``trimesh.tol.merge`` digits, the
+    referenced vertices grouped by equal rounded rows, kept in the order of their first
+    occurrence), so ``vertices[mask]`` and ``inverse[faces]`` are exactly what
+    ``merge_vertices`` leaves; but the rows are grouped through one 64-bit hash instead
+    of trimesh's row-bytes sort. Every group is then checked for equal rows, and any hash
+    collision falls back to trimesh's own grouping: the result never depends on the hash.
+    """
+    import trimesh
+
+    digits = trimesh.util.decimal_to_digits(trimesh.tol.merge)
+    referenced = np.zeros(len(vertices), dtype=bool)
+    referenced[faces] = True
+    ref_rows = np.nonzero(referenced)[0]
+    stacked = (vertices[ref_rows] * (10**digits)).round().astype(np.int64)
+    bits = stacked.view(np.uint64)
+    with np.errstate(over="ignore"):
+        key = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+    _, index, inv = np.unique(key, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    if not np.array_equal(stacked[index][inv], stacked):  # a hash collision: trimesh's grouping
+        u, i = trimesh.grouping.unique_rows(stacked, keep_order=True)
+    else:
+        order = index.argsort()
+        u, i = index[order], order.argsort()[inv]
+    inverse = np.zeros(len(vertices), dtype=np.int64)
+    inverse[ref_rows] = i
+    return ref_rows[u], inverse
+
+
 def extract_mesh(volume, chunk: int = CHUNK, incremental: bool = True):
     """The zero level set of ``volume`` as a ``trimesh.Trimesh`` in world metres.
 
@@ -184,9 +228,9 @@ def extract_mesh(volume, chunk: int = CHUNK, incremental: bool = True):
 
     if not all_v:
         return _empty_mesh()
-    vertices_vox = np.concatenate(all_v)
+    vertices = np.concatenate(all_v) * volume.voxel_size
     faces = np.concatenate(all_f).astype(np.int64)
-    colors = np.concatenate(all_c) if with_color else None
-    mesh = trimesh.Trimesh(vertices_vox * volume.voxel_size, faces, vertex_colors=colors, process=False)
-    mesh.merge_vertices()  # vertices on chunk faces were made by both chunks
-    return mesh
+    # vertices on chunk faces were made by both chunks: merged as trimesh's merge_vertices does
+    mask, inverse = merge_duplicate_vertices(vertices, faces)
+    colors = np.concatenate(all_c)[mask] if with_color else None
+    return trimesh.Trimesh(vertices[mask], inverse[faces], vertex_colors=colors, process=False)
