@@ -152,3 +152,36 @@ def test_views_that_cannot_see_a_change_are_not_rendered_again():
     assert trimmer.last_timing["n_rendered"] >= 1
     assert not view_sees_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 3.5], [0.1, 0.1, 3.6]]]), 3.0)  # beyond max depth
     assert view_sees_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 1.5], [0.1, 0.1, 1.6]]]), 3.0)
+
+
+def test_only_pixels_that_may_see_a_change_are_cast_again():
+    """pixels_seeing_boxes is conservative: outside its pixels, the renders of the mesh before
+    and after a change agree exactly; the incremental trimmer (which casts only those rays)
+    still gives the from-scratch result."""
+    from livepose.core.evaluation.trim import changed_boxes, pixels_seeing_boxes
+
+    room = room_mesh()
+    poses = trajectory(6)
+    trimmer = MeshTrimmer(scale=0.5)
+    cams = _cameras(trimmer, poses)
+    before = trimesh.util.concatenate([room, _box((0.3, 0.6, 1.4), 0.2)])
+    after = trimesh.util.concatenate([room, _box((0.35, 0.6, 1.4), 0.2)])
+    boxes = changed_boxes(before, after)
+    partial = 0
+    for (K_, P, hw), d0, d1 in zip(cams, render_depths(before, cams), render_depths(after, cams)):
+        pix = pixels_seeing_boxes(K_, P, hw, boxes, 3.0)
+        assert pix is None or len(pix) < hw[0] * hw[1]
+        keep = np.ones(hw[0] * hw[1], dtype=bool)
+        if pix is not None:
+            keep[pix] = False
+            partial += 0 < len(pix)
+        assert np.array_equal(d0.reshape(-1)[keep], d1.reshape(-1)[keep])
+    assert partial >= 1  # some view re-cast only part of its rays
+    views = dict(enumerate(cams))
+    trimmer.update(before, views)
+    got = trimmer.update(after, views)
+    want = MeshTrimmer(scale=0.5).trim(after, cams)
+    assert np.array_equal(got.faces, want.faces) and np.array_equal(got.vertices, want.vertices)
+    behind = np.array([[[-0.1, -0.1, -0.05], [0.1, 0.1, 0.5]]])  # reaches behind the camera plane
+    assert pixels_seeing_boxes(K, np.eye(4), (48, 64), behind, 3.0) is None
+    assert len(pixels_seeing_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 3.5], [0.1, 0.1, 3.6]]]), 3.0)) == 0

@@ -24,7 +24,7 @@ import numpy as np
 
 from livepose.core.tsdf import TSDFVolume
 
-__all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "MeshTrimmer"]
+__all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "pixels_seeing_boxes", "MeshTrimmer"]
 
 #: (intrinsics (3, 3), camera-to-world pose (4, 4), (height, width)) of one view
 Camera = tuple[np.ndarray, np.ndarray, tuple[int, int]]
@@ -80,17 +80,22 @@ def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int]) -> np.ndar
     return rays
 
 
-def iter_depths(mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_000) -> Iterator[np.ndarray]:
+def iter_depths(
+    mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_000, pixels: Optional[Sequence[Optional[np.ndarray]]] = None
+) -> Iterator[np.ndarray]:
     """Yield, per camera, ``mesh`` (trimesh) rendered as (H, W) float32 z-depth, 0 = no hit.
 
     One ``RaycastingScene`` is built; rays of several cameras are cast together, at most
-    ``batch_rays`` at a time.
+    ``batch_rays`` at a time. ``pixels[i]`` (flat pixel indices, or None for all) casts
+    only those rays of camera i and yields their depths, (n,) float32: each ray is the
+    one a full render casts, so the values are the same.
     """
     if len(cameras) == 0:
         return
+    pixels = [None] * len(cameras) if pixels is None else list(pixels)
     if len(mesh.faces) == 0:
-        for _, _, hw in cameras:
-            yield np.zeros(hw, dtype=np.float32)
+        for (_, _, hw), pix in zip(cameras, pixels):
+            yield np.zeros(hw if pix is None else len(pix), dtype=np.float32)
         return
     import open3d as o3d
 
@@ -102,13 +107,18 @@ def iter_depths(mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_00
     per_batch = max(1, batch_rays // max(h * w for _, _, (h, w) in cameras))
     for b in range(0, len(cameras), per_batch):
         chunk = cameras[b : b + per_batch]
-        rays = np.concatenate([camera_rays(K, P, hw) for K, P, hw in chunk])
+        chunk_pixels = pixels[b : b + per_batch]
+        rays = np.concatenate(
+            [camera_rays(K, P, hw) if pix is None else camera_rays(K, P, hw)[pix] for (K, P, hw), pix in zip(chunk, chunk_pixels)]
+        )
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
         start = 0
-        for _, _, (h, w) in chunk:
-            yield t_hit[start : start + h * w].reshape(h, w)
-            start += h * w
+        for (_, _, (h, w)), pix in zip(chunk, chunk_pixels):
+            n = h * w if pix is None else len(pix)
+            out = t_hit[start : start + n]
+            yield out.reshape(h, w) if pix is None else out
+            start += n
 
 
 def render_depths(mesh: Any, cameras: Sequence[Camera]) -> list[np.ndarray]:
@@ -217,6 +227,52 @@ def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes:
     return bool((~out).any())
 
 
+def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> Optional[np.ndarray]:
+    """Flat indices of the pixels whose ray may meet one of ``boxes`` ((N, 2, 3) min/max), or None.
+
+    Conservative: each box in front of the camera (every corner at z > 0) covers at most
+    the rectangle spanned by its projected corners, widened by one pixel; a ray through
+    any other pixel centre cannot meet it. None (render the whole view) when a box that
+    may be seen reaches behind the camera plane, or the rectangles cover most of the image.
+    ``pose`` is camera-to-world (metres, OpenCV axes).
+    """
+    h, w = hw
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = boxes[:, 0], boxes[:, 1]
+    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
+    world_to_cam = np.linalg.inv(pose)
+    c = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
+    v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
+    out = (
+        (z <= 0).all(1)
+        | (z > max_depth).all(1)
+        | (x < u0 * z).all(1)
+        | (x > u1 * z).all(1)
+        | (y < v0 * z).all(1)
+        | (y > v1 * z).all(1)
+    )
+    seen = ~out
+    if not seen.any():
+        return np.zeros(0, dtype=np.int64)
+    x, y, z = x[seen], y[seen], z[seen]
+    if (z <= 1e-6).any():
+        return None
+    u = K[0, 0] * x / z + K[0, 2]
+    v = K[1, 1] * y / z + K[1, 2]
+    cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
+    cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
+    cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
+    cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
+    mask = np.zeros((h, w), dtype=bool)
+    for a, b, c0, d in zip(cv0.tolist(), cv1.tolist(), cu0.tolist(), cu1.tolist()):
+        mask[a : b + 1, c0 : d + 1] = True
+    pix = np.flatnonzero(mask)
+    return None if len(pix) > 0.7 * h * w else pix
+
+
 class MeshTrimmer:
     """Render-and-refuse trimming with the evaluation's TSDF parameters.
 
@@ -297,22 +353,30 @@ class MeshTrimmer:
         boxes = None
         if self._last_input is not None:
             boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now)
-        keys = []
+        keys, pixels = [], []
         for k in sorted(views):
             K, P, hw = views[k]
             old = fused.get(k)
             if old is None or boxes is None or not (np.array_equal(old[1], P) and np.array_equal(old[0], K) and old[2].shape == tuple(hw)):
                 keys.append(k)
+                pixels.append(None)
             elif view_sees_boxes(K, P, hw, boxes, self.max_depth):
-                keys.append(k)
+                # same camera: only the rays that may meet a changed triangle are cast again
+                pix = pixels_seeing_boxes(K, P, hw, boxes, self.max_depth)
+                if pix is None or len(pix):
+                    keys.append(k)
+                    pixels.append(pix)
         cams = [views[k] for k in keys]
         c0 = time.perf_counter()
         render_s = fuse_s = 0.0
         n_refused = 0
-        depths = iter_depths(mesh, cams, self.batch_rays)
-        for key, (K, P, _) in zip(keys, cams):
+        depths = iter_depths(mesh, cams, self.batch_rays, pixels)
+        for key, (K, P, _), pix in zip(keys, cams, pixels):
             r0 = time.perf_counter()
             depth = next(depths)
+            if pix is not None:  # the other rays miss every changed triangle: their depth is the fused one
+                part, depth = depth, fused[key][2].copy()
+                depth.reshape(-1)[pix] = part
             r1 = time.perf_counter()
             render_s += r1 - r0
             old = fused.get(key)
