@@ -479,3 +479,31 @@ def test_vertex_merge_is_trimeshs(frames, monkeypatch, collide):
         assert len(mask) < len(verts)  # there were duplicates to merge
         np.testing.assert_array_equal(verts[mask], ref_v)
         np.testing.assert_array_equal(inverse[faces], ref_f)
+
+
+@pytest.mark.parametrize("color", [True, False])
+def test_replace_depth_is_deintegrate_then_integrate_and_remeshes_only_changes(frames, color):
+    from livepose.core.tsdf.mesh import extract_mesh
+
+    vol = fuse(frames, [0, 1, 2], new_volume(block_size=2, color=color))
+    ref = vol.copy()
+    vol.extract_mesh()
+    d, c, p = frames[1]
+    d2 = d.copy()
+    d2[10:20, 50:70] *= 0.9  # a patch moved closer
+    d2[40:, :10] = 0  # a patch lost
+    c2 = c.copy()
+    c2[10:20, 50:70] = 7
+    cols = dict(old_color=c, new_color=c2) if color else {}
+    vol.replace_depth(d, d2, K, p, **cols)
+    ref.deintegrate(d, K, p, color=c if color else None)
+    ref.integrate(d2, K, p, color=c2 if color else None)
+    assert_same_volume(vol, ref)
+    mesh = vol.extract_mesh()
+    assert 0 < vol.last_mesh_stats["n_meshed"] < vol.last_mesh_stats["n_chunks"]
+    assert_same_mesh(mesh, extract_mesh(vol, incremental=False))
+    assert_same_mesh(mesh, ref.extract_mesh())
+    vol.replace_depth(d2, d2, K, p, **({"old_color": c2, "new_color": c2} if color else {}))
+    assert vol.last_mesh_stats is not None and len(vol._take_dirty_keys()) == 0  # nothing changed
+    with pytest.raises(ValueError, match="was not integrated"):
+        vol.replace_depth(frames[5][0], d, K, frames[5][2], **cols)

@@ -382,10 +382,13 @@ class MeshTrimmer:
             old = fused.get(key)
             if old is not None and np.array_equal(old[1], P) and np.array_equal(old[0], K) and np.array_equal(old[2], depth):
                 continue
-            if old is not None and old[2].any():
-                vol.deintegrate(old[2], old[0], old[1])
-            if depth.any():
-                vol.integrate(depth, K, P)
+            if old is not None and old[2].any() and depth.any() and np.array_equal(old[1], P) and np.array_equal(old[0], K):
+                vol.replace_depth(old[2], depth, K, P)  # the same as below; re-meshes only what changed
+            else:
+                if old is not None and old[2].any():
+                    vol.deintegrate(old[2], old[0], old[1])
+                if depth.any():
+                    vol.integrate(depth, K, P)
             fused[key] = (np.array(K, dtype=np.float64), np.array(P, dtype=np.float64), depth)
             n_refused += 1
             fuse_s += time.perf_counter() - r1

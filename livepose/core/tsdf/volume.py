@@ -210,9 +210,12 @@ class TSDFVolume:
             self._color_sum = grow(self._color_sum)
         self._free.extend(range(new - 1, old - 1, -1))
 
+    #: set while replace_depth works out itself which blocks changed
+    _suspend_dirty = False
+
     def _mark_dirty(self, keys: np.ndarray) -> None:
         """Remember blocks whose sums may change (only needed once a mesh is cached)."""
-        if self._mesh_cache is not None:
+        if self._mesh_cache is not None and not self._suspend_dirty:
             self._dirty_keys.append(keys)
 
     def _take_dirty_keys(self) -> np.ndarray:
@@ -367,6 +370,60 @@ class TSDFVolume:
         dead = np.flatnonzero(stats[:, 2] == 0)
         if dead.size:
             self._release([key_list[present[i]] for i in dead.tolist()], slots[dead])
+
+    def replace_depth(
+        self,
+        old_depth: Any,
+        new_depth: Any,
+        intrinsics: Any,
+        pose: Any,
+        weight: float = 1.0,
+        old_color: Any = None,
+        new_color: Any = None,
+    ) -> None:
+        """Swap a fused depth map for another of the same camera: exactly
+        ``deintegrate(old_depth, ...)`` then ``integrate(new_depth, ...)``.
+
+        Why: when the two maps differ in a few pixels (a re-rendered view), most blocks
+        end with the sums they had; only the blocks whose sums changed are meshed again by
+        the next incremental :meth:`extract_mesh`. ``pose`` (4, 4) camera-to-world
+        (metres, OpenCV axes). Errors as :meth:`deintegrate` (volume unchanged) and
+        :meth:`integrate` (the old map stays removed).
+        """
+        if self._mesh_cache is None:  # no mesh cached: nothing to track
+            self.deintegrate(old_depth, intrinsics, pose, weight, old_color)
+            self.integrate(new_depth, intrinsics, pose, weight, new_color)
+            return
+        d_old, k, p, _, _ = self._prepare(old_depth, intrinsics, pose, weight, old_color)
+        d_new, _, _, _, _ = self._prepare(new_depth, intrinsics, pose, weight, new_color)
+        keys = np.union1d(self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p))
+        key_list = keys.tolist()
+        index = self._index
+        before = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        had = before >= 0
+        pools = [a for a in (self._tsdf_sum, self._weight_sum, self._color_sum) if a is not None]
+        snapshot = [a[before[had]].copy() for a in pools]
+        self._suspend_dirty = True
+        try:
+            self.deintegrate(old_depth, intrinsics, pose, weight, old_color)
+            self.integrate(new_depth, intrinsics, pose, weight, new_color)
+        except BaseException:
+            self._suspend_dirty = False
+            self._mark_dirty(keys)
+            raise
+        self._suspend_dirty = False
+        after = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        has = after >= 0
+        changed = had != has
+        both = had & has
+        if both.any():
+            rows = (np.cumsum(had) - 1)[both]
+            pools = [a for a in (self._tsdf_sum, self._weight_sum, self._color_sum) if a is not None]
+            differs = np.zeros(int(both.sum()), dtype=bool)
+            for a, snap in zip(pools, snapshot):
+                differs |= (a[after[both]] != snap[rows]).reshape(len(rows), -1).any(axis=1)
+            changed[both] = differs
+        self._mark_dirty(keys[changed])
 
     # ------------------------------------------------------------------ read-out
 
