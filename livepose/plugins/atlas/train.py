@@ -83,6 +83,20 @@ def _seen_free(dims, origin_world, voxel, depths, k_depth, poses, trunc, max_dep
     return free.reshape(dims)
 
 
+def head_grid_shift(head_voxel: float, fine_voxel: float) -> float:
+    """World offset (m, same on x, y, z) of a head's GT voxel centres from ``I * head_voxel``.
+
+    The heads are sparsified and masked coarse to fine by nearest upsampling (fine voxel
+    j takes coarse cell ``j // f``, f = head_voxel / fine_voxel), so coarse cell I stands
+    for fine voxels f*I .. f*I + f - 1, whose centres average to
+    ``(f*I + (f - 1) / 2) * fine_voxel``. Its target must be the TSDF there; fused at
+    ``I * head_voxel`` (the engine's centre) it sits (f - 1) / 2 fine voxels off (12 cm
+    for the 32 cm head of the reduced model), and a coarse +1 then wipes out real surface.
+    """
+    factor = int(round(head_voxel / fine_voxel))
+    return 0.5 * (factor - 1) * fine_voxel
+
+
 def prepare_scene(dataset: Any, cfg: AtlasConfig, frame_stride: int, gt_stride: int, block_size: int = 8,
                   max_frames: Optional[int] = None) -> SceneData:
     """Read a dataset once: images at ``cfg.image_size`` and GT grids at every head scale."""
@@ -109,23 +123,29 @@ def prepare_scene(dataset: Any, cfg: AtlasConfig, frame_stride: int, gt_stride: 
     gt_idx = list(range(0, len(images), max(1, gt_stride)))
     head_sizes = cfg.head_voxel_sizes()
     fine = cfg.voxel_size
-    vols = []
+    vols, shifts = [], []
     for vs in head_sizes:
+        shift = head_grid_shift(vs, fine)
         vol = TSDFVolume(voxel_size=vs, trunc_voxels=3.0, max_depth=cfg.max_depth, block_size=8)
         for j in gt_idx:
-            vol.integrate(depth_arr[j], k_depth, poses_arr[j])
+            # the engine puts voxel I at I * vs; fusing with the world moved by -shift puts
+            # it at I * vs + shift, the centroid of the fine voxels the head cell covers
+            shifted = poses_arr[j].copy()
+            shifted[:3, 3] -= shift
+            vol.integrate(depth_arr[j], k_depth, shifted)
         vols.append(vol)
+        shifts.append(shift)
     ijk_f, _, _ = vols[-1].voxels()
     lo = np.floor_divide(ijk_f.min(axis=0), block_size) * block_size - block_size
     hi = (np.floor_divide(ijk_f.max(axis=0), block_size) + 2) * block_size
     dims_fine = hi - lo
     tsdfs, observed = [], []
-    for s, (vs, vol) in enumerate(zip(head_sizes, vols)):
+    for s, (vs, vol, shift) in enumerate(zip(head_sizes, vols, shifts)):
         factor = int(round(vs / fine))
         dims = dims_fine // factor
         origin_s = lo // factor
         t = np.ones(tuple(dims), np.float32)
-        o = _seen_free(tuple(dims), origin_s * vs, vs, depth_arr[gt_idx], k_depth, poses_arr[gt_idx], vol.trunc, cfg.max_depth)
+        o = _seen_free(tuple(dims), origin_s * vs + shift, vs, depth_arr[gt_idx], k_depth, poses_arr[gt_idx], vol.trunc, cfg.max_depth)
         ijk, tsdf, _ = vol.voxels()
         rel = ijk - origin_s
         inside = np.all((rel >= 0) & (rel < dims), axis=1)
