@@ -150,8 +150,11 @@ def triangle_keys(mesh: Any) -> np.ndarray:
     bits = np.ascontiguousarray(mesh.vertices, dtype=np.float32).view(np.uint32).astype(np.uint64)
     with np.errstate(over="ignore"):
         vh = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
-        fh = np.sort(vh[faces], axis=1)
-        return _mix(_mix(_mix(fh[:, 0]) ^ fh[:, 1]) ^ fh[:, 2])
+        a, b, c = vh[faces[:, 0]], vh[faces[:, 1]], vh[faces[:, 2]]
+        lo = np.minimum(np.minimum(a, b), c)
+        hi = np.maximum(np.maximum(a, b), c)
+        mid = a + b + c - lo - hi  # exact in wrapping uint64 arithmetic: the sorted triple without a sort
+        return _mix(_mix(_mix(lo) ^ mid) ^ hi)
 
 
 def _member(a: np.ndarray, b: np.ndarray) -> np.ndarray:

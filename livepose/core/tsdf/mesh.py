@@ -142,17 +142,24 @@ def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
     referenced = np.zeros(len(vertices), dtype=bool)
     referenced[faces] = True
     ref_rows = np.nonzero(referenced)[0]
+    if len(ref_rows) == 0:
+        return ref_rows, np.zeros(len(vertices), dtype=np.int64)
     stacked = (vertices[ref_rows] * (10**digits)).round().astype(np.int64)
     bits = stacked.view(np.uint64)
     with np.errstate(over="ignore"):
         key = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
-    _, index, inv = np.unique(key, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
-    if not np.array_equal(stacked[index][inv], stacked):  # a hash collision: trimesh's grouping
+    # group equal keys (any sort will do: a group's first occurrence is its smallest index)
+    order = np.argsort(key)
+    sorted_keys = key[order]
+    new_group = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+    first = np.minimum.reduceat(order, np.flatnonzero(new_group))
+    first_of = np.empty(len(key), dtype=np.int64)
+    first_of[order] = first[np.cumsum(new_group) - 1]  # per row: the first row with its key
+    keep = first_of == np.arange(len(key))
+    u = np.flatnonzero(keep)  # first occurrences, in order
+    i = (np.cumsum(keep) - 1)[first_of]
+    if not np.array_equal(stacked[u][i], stacked):  # a hash collision: trimesh's grouping
         u, i = trimesh.grouping.unique_rows(stacked, keep_order=True)
-    else:
-        order = index.argsort()
-        u, i = index[order], order.argsort()[inv]
     inverse = np.zeros(len(vertices), dtype=np.int64)
     inverse[ref_rows] = i
     return ref_rows[u], inverse

@@ -307,7 +307,10 @@ class TSDFVolume:
                 has ``color=True``, ignored otherwise.
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
-        keys = self._touched_keys(d, k, p)
+        self._integrate_keys(self._touched_keys(d, k, p), d, k, p, wq, c)
+
+    def _integrate_keys(self, keys: np.ndarray, d, k, p, wq: int, c) -> None:
+        """:meth:`integrate` of a prepared frame into the blocks ``keys`` (sorted unique)."""
         if keys.size == 0:
             return
         self._mark_dirty(keys)
@@ -351,7 +354,10 @@ class TSDFVolume:
         negative).
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
-        keys = self._touched_keys(d, k, p)
+        self._deintegrate_keys(self._touched_keys(d, k, p), d, k, p, wq, c)
+
+    def _deintegrate_keys(self, keys: np.ndarray, d, k, p, wq: int, c) -> None:
+        """:meth:`deintegrate` of a prepared frame from the blocks ``keys`` (sorted unique)."""
         if keys.size == 0:
             return
         self._mark_dirty(keys)
@@ -381,49 +387,63 @@ class TSDFVolume:
         old_color: Any = None,
         new_color: Any = None,
     ) -> None:
-        """Swap a fused depth map for another of the same camera: exactly
-        ``deintegrate(old_depth, ...)`` then ``integrate(new_depth, ...)``.
+        """Swap a fused depth map for another of the same camera: the volume becomes exactly
+        what ``deintegrate(old_depth, ...)`` then ``integrate(new_depth, ...)`` leaves.
 
         Why: when the two maps differ in a few pixels (a re-rendered view), most blocks
-        end with the sums they had; only the blocks whose sums changed are meshed again by
-        the next incremental :meth:`extract_mesh`. ``pose`` (4, 4) camera-to-world
-        (metres, OpenCV axes). Errors as :meth:`deintegrate` (volume unchanged) and
-        :meth:`integrate` (the old map stays removed).
+        would get back the sums they had. A block that both maps touch and whose voxels
+        all project (a box around its projected corners, 2 pixels wider) onto pixels
+        where the maps (and colours) agree is skipped: its terms cancel exactly. Only the
+        other blocks are updated, and only they are meshed again by the next incremental
+        :meth:`extract_mesh`. ``pose`` (4, 4) camera-to-world (metres, OpenCV axes).
+        Raises ``ValueError`` like :meth:`deintegrate` / :meth:`integrate` (checked on
+        the blocks updated), leaving the volume unchanged.
         """
-        if self._mesh_cache is None:  # no mesh cached: nothing to track
-            self.deintegrate(old_depth, intrinsics, pose, weight, old_color)
-            self.integrate(new_depth, intrinsics, pose, weight, new_color)
-            return
-        d_old, k, p, _, _ = self._prepare(old_depth, intrinsics, pose, weight, old_color)
-        d_new, _, _, _, _ = self._prepare(new_depth, intrinsics, pose, weight, new_color)
-        keys = np.union1d(self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p))
-        key_list = keys.tolist()
-        index = self._index
-        before = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        had = before >= 0
-        pools = [a for a in (self._tsdf_sum, self._weight_sum, self._color_sum) if a is not None]
-        snapshot = [a[before[had]].copy() for a in pools]
-        self._suspend_dirty = True
+        d_old, k, p, wq, c_old = self._prepare(old_depth, intrinsics, pose, weight, old_color)
+        d_new, _, _, _, c_new = self._prepare(new_depth, intrinsics, pose, weight, new_color)
+        if d_old.shape != d_new.shape:
+            raise ValueError(f"replace_depth: the two depth maps differ in size, {d_old.shape} and {d_new.shape}")
+        keys_old, keys_new = self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p)
+        changed = d_old != d_new
+        if self._color_sum is not None:
+            changed |= (c_old != c_new).any(axis=-1)
+        both = np.intersect1d(keys_old, keys_new, assume_unique=True)
+        skip = both[~self._blocks_seeing(both, changed, k, p)]  # blocks whose terms cancel are left out
+        keys_old = np.setdiff1d(keys_old, skip, assume_unique=True)
+        keys_new = np.setdiff1d(keys_new, skip, assume_unique=True)
+        self._deintegrate_keys(keys_old, d_old, k, p, wq, c_old)
         try:
-            self.deintegrate(old_depth, intrinsics, pose, weight, old_color)
-            self.integrate(new_depth, intrinsics, pose, weight, new_color)
-        except BaseException:
-            self._suspend_dirty = False
-            self._mark_dirty(keys)
+            self._integrate_keys(keys_new, d_new, k, p, wq, c_new)
+        except ValueError:
+            self._integrate_keys(keys_old, d_old, k, p, wq, c_old)  # integer sums: restores exactly
             raise
-        self._suspend_dirty = False
-        after = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        has = after >= 0
-        changed = had != has
-        both = had & has
-        if both.any():
-            rows = (np.cumsum(had) - 1)[both]
-            pools = [a for a in (self._tsdf_sum, self._weight_sum, self._color_sum) if a is not None]
-            differs = np.zeros(int(both.sum()), dtype=bool)
-            for a, snap in zip(pools, snapshot):
-                differs |= (a[after[both]] != snap[rows]).reshape(len(rows), -1).any(axis=1)
-            changed[both] = differs
-        self._mark_dirty(keys[changed])
+
+    def _blocks_seeing(self, keys: np.ndarray, changed: np.ndarray, k: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """(len(keys),) bool: whether a voxel centre of the block may project onto a pixel of
+        ``changed`` (H, W) bool (conservative: True when a corner is near or behind the camera)."""
+        if keys.size == 0:
+            return np.zeros(0, dtype=bool)
+        h, w = changed.shape
+        if not changed.any():
+            return np.zeros(keys.size, dtype=bool)
+        B = self.block_size
+        lo = K_.unpack_keys(keys) * B
+        corners = np.stack([lo + np.array(m) * (B - 1) for m in np.ndindex(2, 2, 2)], axis=1) * self.voxel_size  # (N, 8, 3)
+        world_to_cam = np.linalg.inv(pose)
+        cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        z = cam[..., 2]
+        near = (z <= 1e-3).any(axis=1)
+        zs = np.where(z > 1e-3, z, 1.0)
+        u = k[0, 0] * cam[..., 0] / zs + k[0, 2]
+        v = k[1, 1] * cam[..., 1] / zs + k[1, 2]
+        u0 = np.clip(np.floor(u.min(1)) - 2, 0, w).astype(np.int64)
+        u1 = np.clip(np.ceil(u.max(1)) + 3, 0, w).astype(np.int64)
+        v0 = np.clip(np.floor(v.min(1)) - 2, 0, h).astype(np.int64)
+        v1 = np.clip(np.ceil(v.max(1)) + 3, 0, h).astype(np.int64)
+        sat = np.zeros((h + 1, w + 1), dtype=np.int64)  # summed-area table of the changed pixels
+        sat[1:, 1:] = changed.astype(np.int64).cumsum(0).cumsum(1)
+        count = sat[v1, u1] - sat[v0, u1] - sat[v1, u0] + sat[v0, u0]
+        return near | (count > 0)
 
     # ------------------------------------------------------------------ read-out
 
