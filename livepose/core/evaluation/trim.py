@@ -269,9 +269,13 @@ def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], bo
     cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
     cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
     cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
-    mask = np.zeros((h, w), dtype=bool)
-    for a, b, c0, d in zip(cv0.tolist(), cv1.tolist(), cu0.tolist(), cu1.tolist()):
-        mask[a : b + 1, c0 : d + 1] = True
+    # union of the rectangles: +1/-1 at their corners, then a 2D prefix sum
+    marks = np.zeros((h + 1, w + 1), dtype=np.int64)
+    np.add.at(marks, (cv0, cu0), 1)
+    np.add.at(marks, (cv0, cu1 + 1), -1)
+    np.add.at(marks, (cv1 + 1, cu0), -1)
+    np.add.at(marks, (cv1 + 1, cu1 + 1), 1)
+    mask = marks.cumsum(0).cumsum(1)[:h, :w] > 0
     pix = np.flatnonzero(mask)
     return None if len(pix) > 0.7 * h * w else pix
 
