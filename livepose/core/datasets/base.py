@@ -79,6 +79,29 @@ class Dataset(abc.ABC):
         return f"{self.name}:{self.scene} ({len(self)} frames, {w}x{h})"
 
 
+class PreloadedDataset(Dataset):
+    """A dataset whose poses and image size are read when it is opened (every reader here).
+
+    Subclasses set ``self._poses`` ((N, 4, 4) camera-to-world, NaN rows where unknown)
+    and ``self._hw`` ((height, width) of every frame) in ``__init__``; the frame count is
+    the number of poses, which each reader checks against its image list.
+    """
+
+    _poses: np.ndarray
+    _hw: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self._poses.shape[0])
+
+    @property
+    def gt_poses(self) -> np.ndarray:
+        return self._poses.copy()
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self._hw
+
+
 def intrinsics_for_size(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
     """Scale a (3, 3) pinhole matrix from image size ``src_hw`` to ``dst_hw`` (height, width)."""
     sy = dst_hw[0] / src_hw[0]

@@ -15,7 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from livepose.core.datasets.base import Dataset, intrinsics_for_size
+from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_intrinsics,
     image_size_of,
@@ -36,7 +36,7 @@ from livepose.core.interfaces import Frame
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
 
-class DVMVSDataset(Dataset):
+class DVMVSDataset(PreloadedDataset):
     """A DeepVideoMVS scene: frame i is the i-th image in sorted name order.
 
     Args:
@@ -73,20 +73,9 @@ class DVMVSDataset(Dataset):
         self._hw = tuple(size) if size is not None else self._native_hw
         self._K = intrinsics_for_size(self._K_native, self._native_hw, self._hw)
 
-    def __len__(self) -> int:
-        return len(self._images)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return self._poses.copy()
-
     @property
     def has_depth(self) -> bool:
         return self._depths is not None
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._hw
 
     def frame(self, index: int) -> Frame:
         path = self._images[index]
@@ -99,7 +88,6 @@ class DVMVSDataset(Dataset):
             depth = read_depth_png(self._depths[index], self.depth_scale)
             depth = resize_depth(depth, self._hw)
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(), name=path.stem)
-
 
     def depth(self, index: int) -> tuple[Optional[np.ndarray], np.ndarray]:
         """Frame ``index``'s depth and intrinsics as :meth:`frame` gives them, without decoding the RGB image."""

@@ -21,7 +21,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from livepose.core.datasets.base import Dataset, intrinsics_for_size
+from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_intrinsics,
     image_size_of,
@@ -55,7 +55,7 @@ def _numbered(folder: Path, ext: tuple[str, ...], what: str) -> dict[int, Path]:
     return out
 
 
-class ScanNetDataset(Dataset):
+class ScanNetDataset(PreloadedDataset):
     name = "scannet"
 
     def __init__(self, root: Path, size: Optional[tuple[int, int]] = None, intrinsics_from: str = "color",
@@ -100,17 +100,6 @@ class ScanNetDataset(Dataset):
             raise DataFormatError(f"{lp}: missing LivePose pose-stream file (dataset.livepose_file)")
         #: the scene's LivePose pose stream, when it has one (posestream=livepose falls back to it)
         self.livepose_stream_path: Optional[Path] = lp if lp.is_file() else None
-
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return self._poses.copy()
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._hw
 
     def frame(self, index: int) -> Frame:
         image = resize_rgb(read_rgb(self._colors[index]), self._hw)

@@ -21,7 +21,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from livepose.core.datasets.base import Dataset, intrinsics_for_size
+from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_intrinsics,
     image_size_of,
@@ -41,7 +41,7 @@ from livepose.core.interfaces import Frame
 _NAME = re.compile(r"^frame-(\d+)\.(color\.png|color\.jpg|depth\.png|pose\.txt)$")
 
 
-class SevenScenesDataset(Dataset):
+class SevenScenesDataset(PreloadedDataset):
     name = "sevenscenes"
 
     def __init__(self, root: Path, size: Optional[tuple[int, int]] = None, depth_scale: float = 1000.0, scene: str = ""):
@@ -75,17 +75,6 @@ class SevenScenesDataset(Dataset):
         self._depth_hw = image_size_of(self._depths[0])
         self._hw = tuple(size) if size is not None else self._depth_hw
         self._K = intrinsics_for_size(K, self._depth_hw, self._hw)
-
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return self._poses.copy()
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._hw
 
     def frame(self, index: int) -> Frame:
         image = resize_rgb(read_rgb(self._colors[index]), self._hw)

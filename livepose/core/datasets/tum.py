@@ -23,7 +23,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from livepose.core.datasets.base import Dataset, intrinsics_for_size
+from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_intrinsics,
     image_size_of,
@@ -138,7 +138,7 @@ def interpolate_poses(t_query: np.ndarray, t_gt: np.ndarray, trans: np.ndarray, 
     return out
 
 
-class TUMDataset(Dataset):
+class TUMDataset(PreloadedDataset):
     name = "tum"
 
     def __init__(self, root: Path, K: np.ndarray, size: Optional[tuple[int, int]] = None, depth_scale: float = 5000.0,
@@ -164,17 +164,6 @@ class TUMDataset(Dataset):
         self._native_hw = image_size_of(self._rgb[0])
         self._hw = tuple(size) if size is not None else self._native_hw
         self._K = intrinsics_for_size(K, self._native_hw, self._hw)
-
-    def __len__(self) -> int:
-        return len(self._rgb)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return self._poses.copy()
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._hw
 
     @property
     def timestamps(self) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from livepose.core.datasets.base import Dataset
+from livepose.core.datasets.base import PreloadedDataset
 from livepose.core.datasets.synthetic.room import Room, make_room
 from livepose.core.datasets.synthetic.trajectory import handheld_trajectory
 from livepose.core.errors import ConfigError
@@ -36,7 +36,7 @@ def _textures(seed: int, scene: int) -> np.ndarray:
     return tex
 
 
-class SyntheticDataset(Dataset):
+class SyntheticDataset(PreloadedDataset):
     """One procedural room and a handheld camera path through it (30 Hz by default).
 
     Args:
@@ -78,17 +78,6 @@ class SyntheticDataset(Dataset):
             textures = _textures(self.seed, self.scene_index)
             self._renderer = SceneRenderer(self.room.vertices, self.room.faces, self.room.materials, textures, lights, seed=self.seed)
         return self._renderer
-
-    def __len__(self) -> int:
-        return int(self._poses.shape[0])
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return self._poses.copy()
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self._hw
 
     @property
     def intrinsics(self) -> np.ndarray:
