@@ -57,3 +57,24 @@ def test_every_head_gt_is_the_tsdf_at_its_cells_fine_centroid():
         assert err.max() < 0.01, f"head {s} ({vs} m): GT off its cells' centroid by up to {err.max():.3f} m"
         # and the sign of every coarse cell agrees with the fine voxel at its centroid's depth
         assert np.all((np.sign(tsdf[band]) == np.sign(expected)) | (np.abs(expected) < 0.02))
+
+
+def test_unobserved_targets_are_behind_and_seen_free_ones_in_front():
+    """Regression: unobserved voxels were +1 ("free" in livepose's sign), so the loss's
+    unobserved-z-column rule taught free space behind every wall; the original's +1 is
+    "behind" in its own sign, i.e. -1 in ours."""
+    from livepose.plugins.atlas.train import UNOBSERVED_TSDF
+
+    assert UNOBSERVED_TSDF == -1.0
+    cfg = AtlasConfig.from_mapping(REDUCED_MODEL)
+    scene = prepare_scene(_WallScene(), cfg, frame_stride=1, gt_stride=1)
+    fine = cfg.voxel_size
+    tsdf, observed = scene.tsdf[-1].numpy(), scene.observed[-1].numpy()
+    z = (scene.origin[2] + np.arange(tsdf.shape[2])) * fine
+    behind = np.broadcast_to(z > WALL_Z + 3 * fine + 0.01, tsdf.shape)  # beyond the band, behind the wall
+    front_free = np.broadcast_to((z < WALL_Z - 3 * fine - 0.01) & (z > 0.3), tsdf.shape)
+    assert behind.any() and not observed[behind].any()
+    assert np.all(tsdf[behind] == -1.0)
+    seen = front_free & observed
+    assert seen.sum() > 100 and np.all(tsdf[seen] == 1.0)
+    assert np.all(tsdf[~observed] == -1.0)

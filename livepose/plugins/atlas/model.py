@@ -373,7 +373,9 @@ def tsdf_loss(
 
     preds/targets: (B, 1, X_k, Y_k, Z_k) coarse to fine, livepose sign; observed: bool of
     the same shapes (the original reads "observed" off its sign convention, target < 1;
-    livepose's sign makes free space and unobserved both +1, so it is passed in).
+    in livepose's sign unobserved is -1, like solid, so it is passed in). Targets of
+    unobserved voxels must be -1 (behind), as the original's +1 in its sign: the z-column
+    rule trains them, and +1 would teach "free space behind every wall".
     ``balance``: average the mean over the truncation band (|target| < 1) and the mean
     over the rest, instead of one mean over all voxels. Free space outnumbers the band
     by far; in a few hundred CPU steps the plain mean teaches "everything is empty"

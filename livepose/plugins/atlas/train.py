@@ -31,6 +31,13 @@ from livepose.plugins.atlas.volume import backproject_frame
 
 # Atlas's own training keys (``method.train.*``); the common ones (optim, data, out_dir,
 # seed, export) come from ``livepose/configs/train.yaml``.
+#: Target of voxels no depth map observed (neither near a surface nor seen free). The
+#: original initialises its GT to +1 in its sign (positive = behind the surface) and its
+#: loss trains whole unobserved z-columns (outside the room) to that value; in livepose's
+#: sign (positive = in front) the same value is -1. Using +1 here (as before) taught the
+#: fine head "free" behind every wall, a thin negative shell between two positive regions.
+UNOBSERVED_TSDF = -1.0
+
 DEFAULT_TRAIN = {
     "gt_stride": 2,  # every n-th loaded frame is fused into the ground truth
     "frames_per_sample": 8,
@@ -144,8 +151,11 @@ def prepare_scene(dataset: Any, cfg: AtlasConfig, frame_stride: int, gt_stride: 
         factor = int(round(vs / fine))
         dims = dims_fine // factor
         origin_s = lo // factor
-        t = np.ones(tuple(dims), np.float32)
+        # unobserved = UNOBSERVED_TSDF (-1, "behind a surface"): the original's unobserved
+        # is +1 in ITS sign, which is behind; the z-column rule of the loss trains it there
+        t = np.full(tuple(dims), UNOBSERVED_TSDF, np.float32)
         o = _seen_free(tuple(dims), origin_s * vs + shift, vs, depth_arr[gt_idx], k_depth, poses_arr[gt_idx], vol.trunc, cfg.max_depth)
+        t[o] = 1.0  # seen in front of the surface: known free space
         ijk, tsdf, _ = vol.voxels()
         rel = ijk - origin_s
         inside = np.all((rel >= 0) & (rel < dims), axis=1)
