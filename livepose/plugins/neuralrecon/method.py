@@ -104,16 +104,11 @@ def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, A
     overrides = {k: v for k, v in dict(overrides or {}).items() if v is not None}
     if weights is None:
         return NeuralRecon(NeuralReconConfig.from_mapping(overrides)).eval()
+    from livepose.core.training import load_final_weights
+
     path = Path(weights)
-    if not path.is_file():
-        raise DataFormatError(f"{path}: neuralrecon weights not found (method.weights)")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise DataFormatError(f"{path}: cannot be read as a torch file: {exc}") from exc
-    if not isinstance(blob, Mapping) or "state_dict" not in blob:
-        raise DataFormatError(f"{path}: expected {{'state_dict', 'meta'}} (a livepose training final.pt)")
-    model_cfg = dict(blob.get("meta", {}).get("model", {}))
+    blob = load_final_weights(path)  # names the file when missing, unreadable or malformed
+    model_cfg = dict(blob["meta"].get("model", {}))
     model_cfg.update(overrides)
     model = NeuralRecon(NeuralReconConfig.from_mapping(model_cfg))
     try:
