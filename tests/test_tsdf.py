@@ -462,7 +462,7 @@ def test_vertex_merge_is_trimeshs(frames, monkeypatch, collide):
     from livepose.core.tsdf import mesh as mesh_mod
 
     if collide:
-        monkeypatch.setattr(mesh_mod, "_mix", lambda x: np.zeros_like(x))
+        monkeypatch.setattr(mesh_mod, "splitmix64", lambda x: np.zeros_like(x))
     vol = fuse(frames, [0, 3, 5], new_volume(block_size=4))
     vol.extract_mesh()
     pieces = [p for p in vol._mesh_cache.values() if p is not None]

@@ -23,6 +23,7 @@ from typing import Any, Iterator, Optional, Sequence
 import numpy as np
 
 from livepose.core.tsdf import TSDFVolume
+from livepose.core.tsdf.mesh import splitmix64
 
 __all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "pixels_seeing_boxes", "MeshTrimmer"]
 
@@ -126,16 +127,6 @@ def render_depths(mesh: Any, cameras: Sequence[Camera]) -> list[np.ndarray]:
     return list(iter_depths(mesh, cameras))
 
 
-_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
-
-
-def _mix(x: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
-    x = x ^ (x >> np.uint64(30))
-    x = x * _M1
-    x = x ^ (x >> np.uint64(27))
-    x = x * _M2
-    return x ^ (x >> np.uint64(31))
 
 
 def triangle_keys(mesh: Any) -> np.ndarray:
@@ -149,12 +140,12 @@ def triangle_keys(mesh: Any) -> np.ndarray:
         return np.zeros(0, dtype=np.uint64)
     bits = np.ascontiguousarray(mesh.vertices, dtype=np.float32).view(np.uint32).astype(np.uint64)
     with np.errstate(over="ignore"):
-        vh = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+        vh = splitmix64(splitmix64(splitmix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
         a, b, c = vh[faces[:, 0]], vh[faces[:, 1]], vh[faces[:, 2]]
         lo = np.minimum(np.minimum(a, b), c)
         hi = np.maximum(np.maximum(a, b), c)
         mid = a + b + c - lo - hi  # exact in wrapping uint64 arithmetic: the sorted triple without a sort
-        return _mix(_mix(_mix(lo) ^ mid) ^ hi)
+        return splitmix64(splitmix64(splitmix64(lo) ^ mid) ^ hi)
 
 
 def _member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -202,16 +193,12 @@ def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np
     return np.stack([lo, hi], axis=1)
 
 
-def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> bool:
-    """False only when no box can meet a ray of this view closer than ``max_depth``.
-
-    Conservative: a box is out when its 8 corners all lie beyond one plane of the
-    pyramid through the outermost pixel centres (1 pixel margin), behind the camera, or
-    deeper than ``max_depth`` (those depths are ignored by the fusion anyway).
-    """
-    if len(boxes) == 0:
-        return False
-    lo, hi = boxes[:, 0], boxes[:, 1]
+def _boxes_outside_view(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], lo: np.ndarray, hi: np.ndarray,
+                        max_depth: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(N,) True where box [lo, hi] ((N, 3) each) lies wholly outside the view frustum
+    (behind the camera, beyond ``max_depth`` or past one image border, 1 pixel margin),
+    and its 8 corners in camera coordinates (x, y, z: (N, 8) each). ``pose`` is
+    camera-to-world (metres, OpenCV axes)."""
     corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
     world_to_cam = np.linalg.inv(pose)
     c = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
@@ -227,7 +214,20 @@ def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes:
         | (y < v0 * z).all(1)
         | (y > v1 * z).all(1)
     )
-    return bool((~out).any())
+    return out, (x, y, z)
+
+
+def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> bool:
+    """False only when no box can meet a ray of this view closer than ``max_depth``.
+
+    Conservative: a box is out when its 8 corners all lie beyond one plane of the
+    pyramid through the outermost pixel centres (1 pixel margin), behind the camera, or
+    deeper than ``max_depth`` (those depths are ignored by the fusion anyway).
+    """
+    if len(boxes) == 0:
+        return False
+    lo, hi = boxes[:, 0], boxes[:, 1]
+    return bool((~_boxes_outside_view(K, pose, hw, lo, hi, max_depth)[0]).any())
 
 
 def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> Optional[np.ndarray]:
@@ -243,20 +243,7 @@ def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], bo
     if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
     lo, hi = boxes[:, 0], boxes[:, 1]
-    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
-    world_to_cam = np.linalg.inv(pose)
-    c = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    x, y, z = c[..., 0], c[..., 1], c[..., 2]
-    u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
-    v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
-    out = (
-        (z <= 0).all(1)
-        | (z > max_depth).all(1)
-        | (x < u0 * z).all(1)
-        | (x > u1 * z).all(1)
-        | (y < v0 * z).all(1)
-        | (y > v1 * z).all(1)
-    )
+    out, (x, y, z) = _boxes_outside_view(K, pose, hw, lo, hi, max_depth)
     seen = ~out
     if not seen.any():
         return np.zeros(0, dtype=np.int64)

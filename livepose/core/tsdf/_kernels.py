@@ -223,6 +223,34 @@ def read_tsdf(slots, tsdf_sum, weight_sum):
 
 
 @njit(cache=True, nogil=True)
+def _cube_mask(tsdf, obs):
+    """The mask scikit-image wants (``mask[o + 1]`` = all 8 corners of the cube at ``o``
+    observed) for a dense (N, N, N) chunk, and whether a masked cube has a sign change."""
+    n = tsdf.shape[0]
+    mask = np.zeros((n, n, n), dtype=np.bool_)
+    crossing = False
+    for a in range(n - 1):
+        for b in range(n - 1):
+            for c in range(n - 1):
+                ok = True
+                lo = np.float32(1.0)
+                hi = np.float32(-1.0)
+                for da in range(2):
+                    for db in range(2):
+                        for dc in range(2):
+                            if not obs[a + da, b + db, c + dc]:
+                                ok = False
+                            v = tsdf[a + da, b + db, c + dc]
+                            lo = min(lo, v)
+                            hi = max(hi, v)
+                if ok:
+                    mask[a + 1, b + 1, c + 1] = True
+                    if lo < 0.0 and hi >= 0.0:
+                        crossing = True
+    return mask, crossing
+
+
+@njit(cache=True, nogil=True)
 def dense_chunk(rows, places, tsdf_blocks, observed_blocks, block_size, chunk):
     """One chunk made dense for marching cubes.
 
@@ -246,26 +274,7 @@ def dense_chunk(rows, places, tsdf_blocks, observed_blocks, block_size, chunk):
                 for c in range(min(B, n - sc)):
                     tsdf[sa + a, sb + b, sc + c] = tsdf_blocks[row, a, b, c]
                     obs[sa + a, sb + b, sc + c] = observed_blocks[row, a, b, c]
-    mask = np.zeros((n, n, n), dtype=np.bool_)
-    crossing = False
-    for a in range(n - 1):
-        for b in range(n - 1):
-            for c in range(n - 1):
-                ok = True
-                lo = np.float32(1.0)
-                hi = np.float32(-1.0)
-                for da in range(2):
-                    for db in range(2):
-                        for dc in range(2):
-                            if not obs[a + da, b + db, c + dc]:
-                                ok = False
-                            v = tsdf[a + da, b + db, c + dc]
-                            lo = min(lo, v)
-                            hi = max(hi, v)
-                if ok:
-                    mask[a + 1, b + 1, c + 1] = True
-                    if lo < 0.0 and hi >= 0.0:
-                        crossing = True
+    mask, crossing = _cube_mask(tsdf, obs)
     return tsdf, mask, crossing
 
 
@@ -295,24 +304,5 @@ def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size
                     if w > 0:
                         tsdf[sa + a, sb + b, sc + c] = np.float32(tsdf_sum[s, i] / (w * np.float64(DIST_SCALE)))
                         obs[sa + a, sb + b, sc + c] = True
-    mask = np.zeros((n, n, n), dtype=np.bool_)
-    crossing = False
-    for a in range(n - 1):
-        for b in range(n - 1):
-            for c in range(n - 1):
-                ok = True
-                lo = np.float32(1.0)
-                hi = np.float32(-1.0)
-                for da in range(2):
-                    for db in range(2):
-                        for dc in range(2):
-                            if not obs[a + da, b + db, c + dc]:
-                                ok = False
-                            v = tsdf[a + da, b + db, c + dc]
-                            lo = min(lo, v)
-                            hi = max(hi, v)
-                if ok:
-                    mask[a + 1, b + 1, c + 1] = True
-                    if lo < 0.0 and hi >= 0.0:
-                        crossing = True
+    mask, crossing = _cube_mask(tsdf, obs)
     return tsdf, mask, crossing

@@ -117,7 +117,7 @@ def _mesh_chunk(volume, member_slots: np.ndarray, places: np.ndarray, origin_vox
 _M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 
 
-def _mix(x: np.ndarray) -> np.ndarray:
+def splitmix64(x: np.ndarray) -> np.ndarray:
     """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
     x = x ^ (x >> np.uint64(30))
     x = x * _M1
@@ -147,7 +147,7 @@ def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
     stacked = (vertices[ref_rows] * (10**digits)).round().astype(np.int64)
     bits = stacked.view(np.uint64)
     with np.errstate(over="ignore"):
-        key = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+        key = splitmix64(splitmix64(splitmix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
     # group equal keys (any sort will do: a group's first occurrence is its smallest index)
     order = np.argsort(key)
     sorted_keys = key[order]
