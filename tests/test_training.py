@@ -72,7 +72,36 @@ def test_fit_resume_is_exact(tmp_path):
     assert torch.equal(again.weight, straight.weight)
 
 
+def test_cosine_schedule_warms_up_decays_and_resumes_exactly(tmp_path):
+    cfg = FitConfig.from_mapping({"steps": 100, "lr": 1.0, "lr_schedule": "cosine", "warmup_steps": 10, "min_lr_ratio": 0.1})
+    assert cfg.lr_at(0) == pytest.approx(0.1) and cfg.lr_at(9) == pytest.approx(1.0)
+    assert cfg.lr_at(10) == pytest.approx(1.0)
+    assert cfg.lr_at(55) == pytest.approx(0.55)  # half way: the mean of peak and floor
+    assert cfg.lr_at(100) == pytest.approx(0.1) and cfg.lr_at(500) == pytest.approx(0.1)
+    rates = [cfg.lr_at(s) for s in range(10, 101)]
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+    assert FitConfig.from_mapping({"lr": 0.3}).lr_at(77) == 0.3  # constant is the default
+
+    sched = dict(lr_schedule="cosine", warmup_steps=3, min_lr_ratio=0.0)
+    torch.manual_seed(0)
+    straight = torch.nn.Linear(3, 1, bias=False)
+    init = {k: v.clone() for k, v in straight.state_dict().items()}
+    fit(straight, _batches, _loss, _cfg(steps=20, **sched), tmp_path / "a")
+    part = torch.nn.Linear(3, 1, bias=False)
+    part.load_state_dict(init)
+    fit(part, _batches, _loss, _cfg(steps=20, max_minutes=1e-9, **sched), tmp_path / "b")  # stops after 1 step
+    again = torch.nn.Linear(3, 1, bias=False)
+    fit(again, _batches, _loss, _cfg(steps=20, **sched), tmp_path / "b")
+    assert torch.equal(again.weight, straight.weight)
+    logged = [json.loads(s) for s in (tmp_path / "a" / "history.jsonl").read_text().splitlines()]
+    assert [r["lr"] for r in logged if "lr" in r][-1] == pytest.approx(FitConfig.from_mapping(_cfg(steps=20, **sched)).lr_at(19))
+
+
 def test_fit_rejects_bad_config_and_checkpoint(tmp_path):
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        FitConfig.from_mapping({"lr_schedule": "linear"})
+    with pytest.raises(ConfigError, match="min_lr_ratio"):
+        FitConfig.from_mapping({"min_lr_ratio": 2.0})
     with pytest.raises(ConfigError, match="unknown key"):
         FitConfig.from_mapping({"stepz": 3})
     with pytest.raises(ConfigError, match="train.optim.lr"):

@@ -13,7 +13,10 @@ export: null                    # also copy final.pt here (e.g. the plugin's wei
 
 optim:                          # livepose.core.training.FitConfig
   steps: 200
-  lr: 1.0e-4
+  lr: 1.0e-4                    # peak learning rate
+  lr_schedule: constant         # constant | cosine (decay to lr * min_lr_ratio at `steps`)
+  warmup_steps: 0               # linear warm-up steps
+  min_lr_ratio: 0.05
   weight_decay: 0.0
   grad_clip: 5.0
   log_every: 10

@@ -40,7 +40,12 @@ class FitConfig:
 
     Attributes:
         steps: optimiser steps in total (a resumed run continues up to this number).
-        lr, weight_decay, betas: Adam(W) settings.
+        lr, weight_decay, betas: Adam(W) settings; ``lr`` is the peak learning rate.
+        lr_schedule: ``constant`` or ``cosine`` (linear warm-up, then cosine decay to
+            ``lr * min_lr_ratio`` at ``steps``). The rate is a function of the step only,
+            so a resumed run follows the same curve as an uninterrupted one.
+        warmup_steps: steps of linear warm-up from ``lr / warmup_steps`` (0 = none).
+        min_lr_ratio: the cosine schedule's final rate as a fraction of ``lr``.
         grad_clip: max global gradient norm (0 = off).
         seed: seeds numpy, torch and ``random``; the batch generator is ``default_rng(seed)``.
         log_every: steps between loss lines in the history file.
@@ -55,6 +60,9 @@ class FitConfig:
     lr: float = 1e-4
     weight_decay: float = 0.0
     betas: tuple[float, float] = (0.9, 0.999)
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.05
     grad_clip: float = 0.0
     seed: int = 0
     log_every: int = 10
@@ -87,7 +95,26 @@ class FitConfig:
             setattr(out, key, value)
         if out.steps < 0 or out.lr <= 0 or out.threads < 1:
             raise ConfigError(f"train.optim: need steps >= 0, lr > 0, threads >= 1 (got {out.steps}, {out.lr}, {out.threads})")
+        if out.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"train.optim.lr_schedule: expected one of {list(LR_SCHEDULES)}, got {out.lr_schedule!r}")
+        if out.warmup_steps < 0 or not 0.0 <= out.min_lr_ratio <= 1.0:
+            raise ConfigError(f"train.optim: need warmup_steps >= 0 and 0 <= min_lr_ratio <= 1 "
+                              f"(got {out.warmup_steps}, {out.min_lr_ratio})")
         return out
+
+    def lr_at(self, step: int) -> float:
+        """Learning rate for optimiser step ``step`` (0-based: the step about to be taken)."""
+        if self.warmup_steps and step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        if self.lr_schedule == "constant":
+            return self.lr
+        span = max(self.steps - self.warmup_steps, 1)
+        progress = min(max(step - self.warmup_steps, 0) / span, 1.0)
+        low = self.lr * self.min_lr_ratio
+        return low + 0.5 * (self.lr - low) * (1.0 + math.cos(math.pi * progress))
+
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -249,6 +276,9 @@ def fit(
                 raise FloatingPointError(f"train: loss became {float(loss.detach())} at step {step + 1}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            lr_now = cfg.lr_at(step)
+            for group in optimizer.param_groups:
+                group["lr"] = lr_now
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             optimizer.step()
@@ -259,7 +289,7 @@ def fit(
                 bar.update(1)
                 bar.set_postfix(loss=f"{last_loss:.4f}")
             if step % max(cfg.log_every, 1) == 0 or step == cfg.steps:
-                log({"step": step, "loss": float(np.mean(window)), "seconds": round(time.monotonic() - start, 2),
+                log({"step": step, "loss": float(np.mean(window)), "seconds": round(time.monotonic() - start, 2), "lr": lr_now,
                      **{k: float(v) for k, v in extra.items()}})
                 window = []
             if cfg.validate_every and step % cfg.validate_every == 0 and step < cfg.steps:
