@@ -34,6 +34,7 @@ def test_livepose_train_tiny_run_resumes_and_exports(tmp_path):
         "method.train.model={mnasnet_alpha:0.25,fpn_channels:4,hyper_channels:2,n_planes:8}",
         "method.train.image_size=[64,64]",
         "method.train.sequence_length=3",
+        "method.train.cost_volume_loss=0.25",
         f"data.train_scenes=[{scene % 1}]",
         f"data.val_scenes=[{scene % 2}]",
         "data.val_max_frames=12",
@@ -52,4 +53,40 @@ def test_livepose_train_tiny_run_resumes_and_exports(tmp_path):
     assert train_cmd.main(args + ["optim.steps=3"]) == 0  # resumes at step 2
     history = [json.loads(s) for s in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     assert [r["step"] for r in history if "loss" in r][-1] == 3
+    assert all(r["cost_volume_ce"] > 0 for r in history if "loss" in r)
     assert load_checkpoint(tmp_path / "w.pt")[1]["steps"] == 3
+
+
+def test_cost_volume_loss_rewards_the_true_plane_and_skips_invalid_pixels():
+    import torch
+
+    from livepose.plugins.deepvideomvs.model import FusionNet, FusionNetWidths
+    from livepose.plugins.deepvideomvs.train import cost_volume_loss
+
+    net = FusionNet(FusionNetWidths.from_mapping({"mnasnet_alpha": 0.25, "fpn_channels": 4, "hyper_channels": 2, "n_planes": 8}))
+    planes = net.planes  # plane 0 = max_depth, uniform in inverse depth
+    gt = torch.full((1, 4, 4), float(planes[5]))
+    gt[0, 0, 0] = 0.0  # invalid pixel: not scored
+    right = torch.zeros(1, 8, 2, 2)
+    right[:, 5] = 10.0
+    wrong = torch.zeros(1, 8, 2, 2)
+    wrong[:, 1] = 10.0
+    assert cost_volume_loss(right, gt, net) < 0.01 < 5.0 < cost_volume_loss(wrong, gt, net)
+    # half way between planes 2 and 3 in inverse depth: two-hot, both neighbours count
+    mid = 1.0 / (0.5 / float(planes[2]) + 0.5 / float(planes[3]))
+    two = torch.zeros(1, 8, 2, 2)
+    two[:, 2] = two[:, 3] = 10.0
+    assert cost_volume_loss(two, torch.full((1, 4, 4), mid), net) == pytest.approx(float(torch.log(torch.tensor(2.0))), abs=1e-3)
+    # gradient only through valid pixels: a depth-less image gives a zero loss with a graph
+    cost = torch.zeros(1, 8, 2, 2, requires_grad=True)
+    empty = cost_volume_loss(cost, torch.zeros(1, 4, 4), net)
+    empty.backward()
+    assert float(empty.detach()) == 0.0 and float(cost.grad.abs().sum()) == 0.0
+
+
+def test_cost_volume_loss_config_is_checked():
+    from livepose.core.errors import ConfigError
+    from livepose.plugins.deepvideomvs.train import make_batch_source
+
+    with pytest.raises(ConfigError, match="cost_volume_loss"):
+        make_batch_source([], {"cost_volume_loss": -1})

@@ -29,4 +29,5 @@ train:                          # `livepose train method=deepvideomvs` (docs/dee
   scale_augmentation: [0.666, 1.5]  # depth and translation scaled together (geometry stays exact)
   color_augmentation: true
   detach_measurement_features: true  # no gradient through the measurement warp (about 2x cheaper backward)
+  cost_volume_loss: 0.0         # weight of the cross-entropy on the raw cost volume (our addition; 0 = the original's loss)
   init: null                    # start from this livepose checkpoint

@@ -351,6 +351,7 @@ class FusionNet(nn.Module):
         previous_depth: Optional[torch.Tensor] = None,
         depth_estimate_bottom: Optional[torch.Tensor] = None,
         ref_features: Optional[tuple[torch.Tensor, ...]] = None,
+        extras: Optional[dict[str, torch.Tensor]] = None,
     ) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, torch.Tensor]]:
         """Predict the depth of one keyframe (batched).
 
@@ -367,6 +368,8 @@ class FusionNet(nn.Module):
             depth_estimate_bottom: (B, 1, H/32, W/32) depth of this view used instead
                 (training feeds the ground truth here).
             ref_features: precomputed :meth:`features` of ``image``.
+            extras: when given, receives ``"cost_volume"`` (B, n_planes, H/2, W/2), for
+                training losses that supervise the matching directly.
 
         Returns:
             (depths at 1, 1/2, 1/4, 1/8, 1/16 as (B, h, w) tensors), new LSTM state.
@@ -376,6 +379,8 @@ class FusionNet(nn.Module):
         half_k = intrinsics.clone()
         half_k[:, :2] = half_k[:, :2] / 2.0
         cost = fused_cost_volume(feats[0], meas_half_features, pose, meas_poses, half_k, self.planes.tolist())
+        if extras is not None:
+            extras["cost_volume"] = cost
         skip0, skip1, skip2, skip3, bottom = self.cost_volume_encoder(*feats, cost)
         bottom_k = intrinsics.clone()
         bottom_k[:, :2] = bottom_k[:, :2] / 32.0

@@ -7,6 +7,14 @@ runs along the run, its hidden state warped with the ground-truth depth at 1/32 
 the original trains). Loss: the original's "L1-inv", mean |1/gt - 1/pred| over valid
 pixels at the five scales, averaged over the predicted keyframes.
 
+Optionally (``method.train.cost_volume_loss`` > 0, our addition, not the original's) the
+raw cost volume is supervised too: a softmax over its planes is pulled towards the plane
+of the ground-truth inverse depth (cross-entropy with a two-hot target). WHY: trained from
+scratch on two CPU cores, without ImageNet features, the network first learns the
+scenes' mean depth and ignores the matching (its predictions barely follow the true
+depth); a direct matching signal on the features makes the cost volume informative
+from the first steps, and the encoder-decoder then has something to read.
+
 Validation runs the online predictor (keyframe buffer, splatted previous depth) over
 held-out scenes and scores it, and the plane-sweep baseline on the same keyframes
 and measurement frames, with DeepVideoMVS's depth metrics.
@@ -34,7 +42,7 @@ from .model import FusionNet, FusionNetWidths
 from .predictor import DepthPredictor
 from .weights import load_checkpoint, save_checkpoint
 
-__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "evaluate_depth", "train"]
+__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "cost_volume_loss", "evaluate_depth", "train"]
 
 
 def sample_keyframe_run(scene: SceneCache, length: int, keyframe_distance: float, rng: np.random.Generator) -> Optional[list[int]]:
@@ -75,6 +83,9 @@ def make_batch_source(scenes: Sequence[SceneCache], tcfg: Mapping[str, Any]):
     scale_range = tcfg.get("scale_augmentation") or [1.0, 1.0]
     color = bool(tcfg.get("color_augmentation", True))
     detach = bool(tcfg.get("detach_measurement_features", True))
+    cv_weight = float(tcfg.get("cost_volume_loss", 0.0) or 0.0)
+    if cv_weight < 0:
+        raise ConfigError(f"method.train.cost_volume_loss must be >= 0, got {cv_weight}")
     if length < 2:
         raise ConfigError(f"method.train.sequence_length must be >= 2, got {length}")
 
@@ -104,6 +115,7 @@ def make_batch_source(scenes: Sequence[SceneCache], tcfg: Mapping[str, Any]):
                 "measurements": meas_per_sample,
                 "n_meas": [min(n_meas, j) for j in range(length)],
                 "detach_measurements": detach,
+                "cost_volume_loss": cv_weight,
             }
 
     return make_batches
@@ -118,6 +130,35 @@ def _l1_inv(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return (1.0 / g[valid] - 1.0 / pred[valid]).abs().mean()
 
 
+def cost_volume_loss(cost: torch.Tensor, gt: torch.Tensor, net: FusionNet) -> torch.Tensor:
+    """Cross-entropy of softmax-over-planes(cost) against the ground-truth plane.
+
+    Args:
+        cost: (B, D, h, w) mean feature dot products (higher = better match).
+        gt: (B, H, W) depth in metres, 0 = invalid; nearest-resized to (h, w).
+        net: gives the plane range (planes are uniform in inverse depth).
+
+    The target is two-hot: the ground truth's fractional plane index in inverse depth,
+    split linearly between its two neighbouring planes. Pixels outside the plane range
+    or without depth are not scored.
+    """
+    w = net.widths
+    g = F.interpolate(gt[:, None], size=cost.shape[-2:], mode="nearest")[:, 0]
+    n = cost.shape[1]
+    inv_step = (1.0 / w.min_depth - 1.0 / w.max_depth) / (n - 1)
+    index = (1.0 / g.clamp(min=1e-6) - 1.0 / w.max_depth) / inv_step  # plane 0 = max_depth
+    valid = (g > 0) & (index >= 0) & (index <= n - 1)
+    if not valid.any():
+        return cost.sum() * 0.0
+    logp = F.log_softmax(cost, dim=1).permute(0, 2, 3, 1)[valid]  # (P, D)
+    idx = index[valid]
+    low = idx.floor().clamp(max=n - 2)
+    frac = (idx - low)[:, None]
+    low = low.long()[:, None]
+    picked = logp.gather(1, low) * (1.0 - frac) + logp.gather(1, low + 1) * frac
+    return -picked.mean()
+
+
 def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
     """Run the LSTM along each sampled keyframe run; the summed five-scale L1-inv, averaged over keyframes."""
     images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
@@ -128,6 +169,8 @@ def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tens
     state, prev_pose = None, None
     total = images.new_zeros(())
     full = images.new_zeros(())
+    cv_weight = float(batch.get("cost_volume_loss", 0.0))
+    cv_total = images.new_zeros(())
     for j in range(1, length):
         n = batch["n_meas"][j]
         meas_feats = [torch.stack([feats[0][s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
@@ -137,15 +180,24 @@ def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tens
         gt = depths[:, j]
         bottom_size = (images.shape[-2] // 32, images.shape[-1] // 32)
         estimate = F.interpolate(gt[:, None], size=bottom_size, mode="nearest") if prev_pose is not None else None
+        extras: dict[str, torch.Tensor] = {}
         preds, state = net.step(
             images[:, j], poses[:, j], k, meas_feats, meas_poses, state=state, previous_pose=prev_pose,
             depth_estimate_bottom=estimate, ref_features=tuple(f[:, j] for f in feats),
+            extras=extras if cv_weight > 0 else None,
         )
         prev_pose = poses[:, j]
         losses = [_l1_inv(p, gt) for p in preds]
         total = total + sum(losses)
         full = full + losses[0].detach()
-    return total / (length - 1), {"l1_inv_full": float(full) / (length - 1)}
+        if cv_weight > 0:
+            cv = cost_volume_loss(extras["cost_volume"], gt, net)
+            total = total + cv_weight * cv
+            cv_total = cv_total + cv.detach()
+    figures = {"l1_inv_full": float(full) / (length - 1)}
+    if cv_weight > 0:
+        figures["cost_volume_ce"] = float(cv_total) / (length - 1)
+    return total / (length - 1), figures
 
 
 def evaluate_depth(net: FusionNet, size: tuple[int, int], scenes: Sequence[SceneCache], n_meas: int = 2,
