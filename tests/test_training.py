@@ -97,7 +97,39 @@ def test_cosine_schedule_warms_up_decays_and_resumes_exactly(tmp_path):
     assert [r["lr"] for r in logged if "lr" in r][-1] == pytest.approx(FitConfig.from_mapping(_cfg(steps=20, **sched)).lr_at(19))
 
 
+def test_batchnorm_recalibration_replaces_stale_running_statistics(tmp_path):
+    from livepose.core.training import recalibrate_batchnorm
+
+    def shifted_batches(split, rng):
+        while True:
+            x = torch.as_tensor(rng.normal(5.0, 2.0, size=(64, 3)), dtype=torch.float32)
+            yield x, x.sum(1, keepdim=True)
+
+    def make():
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.BatchNorm1d(3, momentum=0.0003), torch.nn.Linear(3, 1))
+
+    plain = make()
+    fit(plain, shifted_batches, _loss, _cfg(steps=20), tmp_path / "plain")
+    assert float(plain[0].running_mean.mean()) < 0.1  # momentum 0.0003: still near 0 after 20 steps
+    fixed = make()
+    fit(fixed, shifted_batches, _loss, _cfg(steps=20, bn_recalibration_batches=10), tmp_path / "fixed")
+    assert fixed[0].running_mean.numpy() == pytest.approx([5.0, 5.0, 5.0], abs=0.3)
+    assert fixed[0].running_var.numpy() == pytest.approx([4.0, 4.0, 4.0], rel=0.2)
+    assert fixed[0].momentum == 0.0003 and fixed.training  # restored
+    blob = load_final_weights(tmp_path / "fixed" / "final.pt")
+    assert torch.equal(blob["state_dict"]["0.running_mean"], fixed[0].running_mean)
+    # the bare function: eval mode is restored, the count of layers returned
+    net = make().eval()
+    calls = []
+    assert recalibrate_batchnorm(net, lambda: calls.append(net(torch.full((4, 3), 2.0) + torch.arange(4.0)[:, None])), 3) == 1
+    assert len(calls) == 3 and not net.training
+    assert net[0].running_mean.numpy() == pytest.approx([3.5, 3.5, 3.5])
+
+
 def test_fit_rejects_bad_config_and_checkpoint(tmp_path):
+    with pytest.raises(ConfigError, match="bn_recalibration_batches"):
+        FitConfig.from_mapping({"bn_recalibration_batches": -1})
     with pytest.raises(ConfigError, match="lr_schedule"):
         FitConfig.from_mapping({"lr_schedule": "linear"})
     with pytest.raises(ConfigError, match="min_lr_ratio"):

@@ -25,6 +25,7 @@ optim:                          # livepose.core.training.FitConfig
   max_minutes: 0                # stop (after a checkpoint) when this much wall time is used; 0 = no limit
   threads: 1                    # torch threads; the shared machines have 2 cores
   progress: true
+  bn_recalibration_batches: 0   # after the last step, re-estimate BatchNorm statistics over this many training batches
 
 data:
   stride: 1                     # use every stride-th frame of each scene

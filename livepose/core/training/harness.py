@@ -27,7 +27,7 @@ import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
 
-__all__ = ["FitConfig", "FitResult", "fit", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
+__all__ = ["FitConfig", "FitResult", "fit", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FINAL_NAME = "final.pt"
@@ -54,6 +54,13 @@ class FitConfig:
         max_minutes: stop early (after a checkpoint) when this wall time is used; 0 = no limit.
         threads: torch intra-op threads (the shared CI machines have 2 cores).
         progress: show a tqdm bar on stderr.
+        bn_recalibration_batches: after the last step, re-estimate every BatchNorm's running
+            statistics as the plain average over this many training batches (forward
+            only, train mode, no gradients); 0 = keep the running averages. WHY: a
+            backbone that keeps torchvision's BatchNorm momentum (MNASNet: 0.0003) and is
+            trained from scratch for a few thousand steps ends with running statistics
+            still near their initial values, so eval mode computes other features than
+            training did.
     """
 
     steps: int = 100
@@ -71,6 +78,7 @@ class FitConfig:
     max_minutes: float = 0.0
     threads: int = 1
     progress: bool = True
+    bn_recalibration_batches: int = 0
 
     @classmethod
     def from_mapping(cls, values: Optional[Mapping[str, Any]]) -> "FitConfig":
@@ -97,6 +105,8 @@ class FitConfig:
             raise ConfigError(f"train.optim: need steps >= 0, lr > 0, threads >= 1 (got {out.steps}, {out.lr}, {out.threads})")
         if out.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.optim.lr_schedule: expected one of {list(LR_SCHEDULES)}, got {out.lr_schedule!r}")
+        if out.bn_recalibration_batches < 0:
+            raise ConfigError(f"train.optim.bn_recalibration_batches must be >= 0, got {out.bn_recalibration_batches}")
         if out.warmup_steps < 0 or not 0.0 <= out.min_lr_ratio <= 1.0:
             raise ConfigError(f"train.optim: need warmup_steps >= 0 and 0 <= min_lr_ratio <= 1 "
                               f"(got {out.warmup_steps}, {out.min_lr_ratio})")
@@ -180,6 +190,33 @@ def load_final_weights(path: Path) -> dict:
         raise DataFormatError(f"{path}: expected a dict with 'state_dict' (and 'meta'), got {type(blob).__name__}")
     blob.setdefault("meta", {})
     return blob
+
+
+def recalibrate_batchnorm(model: torch.nn.Module, forward: Callable[[], Any], n_batches: int) -> int:
+    """Reset every BatchNorm's running statistics and re-estimate them over ``n_batches`` calls.
+
+    ``forward()`` runs the model on one batch (its output is ignored); it is called in train
+    mode under ``torch.no_grad`` with cumulative averaging (``momentum=None``). Restores the
+    momenta and the previous train/eval mode. Returns the number of BatchNorm layers.
+    """
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+    if not bns or n_batches <= 0:
+        return len(bns)
+    momenta = [m.momentum for m in bns]
+    was_training = model.training
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    model.train()
+    try:
+        with torch.no_grad():
+            for _ in range(n_batches):
+                forward()
+    finally:
+        for m, mom in zip(bns, momenta):
+            m.momentum = mom
+        model.train(was_training)
+    return len(bns)
 
 
 def fit(
@@ -302,6 +339,11 @@ def fit(
     finally:
         if bar is not None:
             bar.close()
+    if cfg.bn_recalibration_batches and step > resumed_from:
+        # a separate generator: the training batches after a resume stay those of one long run
+        bn_batches = iter(make_batches("train", np.random.default_rng([cfg.seed, step])))
+        recalibrate_batchnorm(model, lambda: loss_fn(model, next(bn_batches)), cfg.bn_recalibration_batches)
+        log({"step": step, "bn_recalibration_batches": cfg.bn_recalibration_batches})
     checkpoint()
     metrics = run_validation()
     final_path = out / FINAL_NAME
