@@ -389,3 +389,41 @@ def test_build_rejects_bad_config(tmp_path):
         _parts(tmp_path, image_size=[60, 64])
     with pytest.raises(DataFormatError, match="not found"):
         _parts(tmp_path, weights=str(tmp_path / "nope.pt"))
+
+
+def test_consistent_views_counts_agreeing_depth_maps():
+    k = small_k(32, 40)
+    depth = np.full((32, 40), 2.0, np.float32)
+    depth[0, 0] = 0.0  # no depth: never counted
+    moved = translation(0.1)
+    # the same fronto-parallel plane z = 2 seen from a camera 10 cm to the side: depth 2 everywhere
+    count = geometry.consistent_views(depth, k, translation(), [(depth, k, moved), (depth, k, translation())], 0.05)
+    assert count[0, 0] == 0 and count[16, 20] == 2
+    # pixels that leave the moved view's image agree only with the unmoved one
+    assert count[16, 0] == 1 and count[16, -1] == 2
+    wrong = depth * 1.2  # 20 % off: disagrees at 5 % tolerance, agrees at 25 %
+    assert geometry.consistent_views(wrong, k, translation(), [(depth, k, translation())], 0.05).max() == 0
+    assert geometry.consistent_views(wrong, k, translation(), [(depth, k, translation())], 0.25)[16, 20] == 1
+
+
+def test_depth_filter_drops_disagreeing_pixels_and_stays_exact(tmp_path):
+    parts = _parts(tmp_path, depth_filter_rel=0.1, depth_filter_views=2)
+    assert parts.info["depth_filter_rel"] == 0.1
+    rec = parts.new_reconstruction()
+    poses = [translation(0.12 * i) for i in range(4)]
+    b0 = _bundle(0, [0, 1, 2, 3], poses)
+    parts.integrator.integrate(rec, b0)
+    store = rec.store
+    assert len(store.recent) == 2 and len(store.filtered_fraction) == 2  # 3 depths: the first is kept whole
+    raw_last = store.recent[-1][0]
+    kept = store.depths[3].depth
+    assert np.all((kept == 0) | (kept == raw_last)) and (kept > 0).sum() <= (raw_last > 0).sum()
+    # what is stored is what is fused and de-fused: removal stays exact
+    parts.deintegrator.deintegrate(rec, b0)
+    assert rec.volume.voxels()[0].shape[0] == 0
+    # and the filter's memory survives a save / load
+    other = _parts(tmp_path, depth_filter_rel=0.1).new_reconstruction()
+    other.load_state_dict(rec.state_dict())
+    assert len(other.store.recent) == 2 and np.array_equal(other.store.recent[-1][0], raw_last)
+    with pytest.raises(ConfigError, match="depth_filter_rel"):
+        _parts(tmp_path, depth_filter_rel=1.5)

@@ -24,6 +24,7 @@ __all__ = [
     "warp_by_depth",
     "splat_previous_depth",
     "pose_distance",
+    "consistent_views",
 ]
 
 
@@ -190,6 +191,50 @@ def splat_previous_depth(
         first_t = torch.from_numpy(first).to(flat.device)
         out[i, 0].view(-1)[flat[first_t]] = zs[first_t]
     return out
+
+
+def consistent_views(
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    pose: np.ndarray,
+    others: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    rel_tol: float,
+) -> np.ndarray:
+    """Per pixel, how many other depth maps agree with this one (multi-view geometric check).
+
+    A pixel's 3D point is moved into each other view; it agrees there when it lands on a
+    pixel with depth whose value matches the point's depth within ``rel_tol`` (relative).
+
+    Args:
+        depth: (h, w) metres, 0 = none.
+        intrinsics: (3, 3) for (h, w); pose: (4, 4) camera-to-world.
+        others: (depth (h', w'), K (3, 3), camera-to-world pose (4, 4)) of the other views.
+        rel_tol: e.g. 0.1 = 10 %.
+
+    Returns:
+        (h, w) int32 counts in 0 .. len(others).
+    """
+    h, w = depth.shape
+    count = np.zeros((h, w), np.int32)
+    vv, uu = np.mgrid[0:h, 0:w]
+    rays = np.linalg.inv(np.asarray(intrinsics, np.float64)) @ np.stack([uu.ravel(), vv.ravel(), np.ones(h * w)])
+    points = rays * depth.reshape(1, -1).astype(np.float64)
+    world = np.asarray(pose, np.float64)[:3, :3] @ points + np.asarray(pose, np.float64)[:3, 3:]
+    for other_depth, other_k, other_pose in others:
+        oh, ow = other_depth.shape
+        to_cam = np.linalg.inv(np.asarray(other_pose, np.float64))
+        cam = to_cam[:3, :3] @ world + to_cam[:3, 3:]
+        z = cam[2]
+        proj = np.asarray(other_k, np.float64) @ cam
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.round(proj[0] / z)
+            v = np.round(proj[1] / z)
+        ok = (depth.ravel() > 0) & (z > 1e-6) & (u >= 0) & (v >= 0) & (u < ow) & (v < oh)
+        seen = np.zeros(h * w, np.float64)
+        seen[ok] = other_depth[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+        agree = ok & (seen > 0) & (np.abs(z - seen) <= rel_tol * seen)
+        count += agree.reshape(h, w).astype(np.int32)
+    return count
 
 
 def pose_distance(reference_pose: np.ndarray, measurement_pose: np.ndarray) -> tuple[float, float, float]:

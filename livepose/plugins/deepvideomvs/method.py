@@ -9,6 +9,13 @@ once per keyframe (the paper's relaxed policy) unless ``recompute_depth_on_updat
 set, which re-runs the network with the new poses before re-integration (without
 recurrent state: the sequence it came from is gone).
 
+Optional multi-view consistency filter (``depth_filter_rel``, our addition): before a new
+depth is stored, pixels that agree with none of the previous ``depth_filter_views``
+predicted depths (within the relative tolerance, at the poses of the time) are dropped.
+WHY: a network that commits to its matches is wrong in places by far more than a voxel,
+and each such pixel puts a floating surface into the TSDF; what is stored is what is
+fused and de-fused, so de-integration stays exact.
+
 The depth store is shared by every reconstruction the parts make, so ``from_scratch``
 rebuilds also reuse the depths instead of running the network again.
 Poses are 4x4 camera-to-world (metres, OpenCV axes).
@@ -29,6 +36,7 @@ from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
 from livepose.core.tsdf import TSDFVolume
 
+from .geometry import consistent_views
 from .keyframes import KeyframeDecision
 from .model import FusionNet, FusionNetWidths
 from .predictor import DepthPredictor, prepare_image
@@ -57,10 +65,15 @@ class StoredDepth:
 class DepthStore:
     """Per-keyframe depths (by frame index), the online predictor, and the latest poses."""
 
-    def __init__(self, predictor: DepthPredictor, recompute_on_update: bool, keep_images: bool) -> None:
+    def __init__(self, predictor: DepthPredictor, recompute_on_update: bool, keep_images: bool,
+                 filter_rel: float = 0.0, filter_views: int = 2) -> None:
         self.predictor = predictor
         self.recompute_on_update = recompute_on_update
         self.keep_images = keep_images
+        self.filter_rel = float(filter_rel)
+        self.filter_views = int(filter_views)
+        self.recent: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # unfiltered (depth, K, pose), newest last
+        self.filtered_fraction: list[float] = []
         self.depths: dict[int, StoredDepth] = {}
         self.latest_pose: dict[int, np.ndarray] = {}
         self.source_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # index -> (image, K) for recomputation
@@ -69,6 +82,7 @@ class DepthStore:
 
     def nbytes(self) -> int:
         total = sum(s.nbytes() for s in self.depths.values())
+        total += sum(d.nbytes for d, _, _ in self.recent)
         total += sum(im.nbytes + k.nbytes for im, k in self.source_frames.values())
         return int(total + self.predictor.memory_bytes())
 
@@ -82,7 +96,8 @@ class DepthStore:
             self.predict_seconds += time.perf_counter() - t0
             if pred is not None:
                 self.predictions += 1
-                stored = StoredDepth(pred.depth, pred.intrinsics, pred.image, pred.measurement_indices, int(decision))
+                stored = StoredDepth(self._filtered(pred.depth, pred.intrinsics, pose), pred.intrinsics, pred.image,
+                                     pred.measurement_indices, int(decision))
             else:
                 _, k = prepare_image(frame.image, frame.intrinsics, self.predictor.size)
                 stored = StoredDepth(None, k, None, [], int(decision))
@@ -104,6 +119,21 @@ class DepthStore:
                 self.predictions += 1
                 stored.depth, stored.intrinsics = depth, k
         return self._remember(index, pose, stored)
+
+    def _filtered(self, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """``depth`` with the pixels no recent prediction agrees with set to 0 (when the filter is on).
+
+        The first prediction (nothing to compare with) is kept whole.
+        """
+        if self.filter_rel <= 0:
+            return depth
+        out = depth
+        if self.recent:
+            agree = consistent_views(depth, intrinsics, pose, self.recent, self.filter_rel)
+            out = np.where(agree >= 1, depth, 0.0).astype(np.float32)
+            self.filtered_fraction.append(float(1.0 - (out > 0).sum() / max(int((depth > 0).sum()), 1)))
+        self.recent = (self.recent + [(depth, np.asarray(intrinsics, np.float64), np.asarray(pose, np.float64).copy())])[-self.filter_views:]
+        return out
 
     def _remember(self, index: int, pose: np.ndarray, stored: StoredDepth) -> StoredDepth:
         self.latest_pose[index] = np.asarray(pose, dtype=np.float64).copy()
@@ -140,7 +170,8 @@ class DVMVSReconstruction(Reconstruction):
         return {"volume": self.volume.state_dict(), "depths": depths,
                 "latest_pose": {int(k): v for k, v in self.store.latest_pose.items()},
                 "source_frames": {int(k): v for k, v in self.store.source_frames.items()},
-                "buffer": buffer, "lost_counter": p.buffer.lost_counter, "recurrent": recurrent}
+                "buffer": buffer, "lost_counter": p.buffer.lost_counter, "recurrent": recurrent,
+                "filter_recent": [{"depth": d, "intrinsics": k, "pose": q} for d, k, q in self.store.recent]}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         from .predictor import BufferedKeyframe
@@ -151,6 +182,7 @@ class DVMVSReconstruction(Reconstruction):
                     for i, d in state["depths"].items()}
         s.latest_pose = {int(k): np.asarray(v) for k, v in state["latest_pose"].items()}
         s.source_frames = {int(k): tuple(v) for k, v in state.get("source_frames", {}).items()}
+        s.recent = [(np.asarray(r["depth"]), np.asarray(r["intrinsics"]), np.asarray(r["pose"])) for r in state.get("filter_recent", [])]
         p = s.predictor
         p.buffer.clear()
         for e in state["buffer"]:
@@ -263,7 +295,13 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     trunc_voxels = _positive(cfg, "trunc_voxels", 3.0)
     max_depth = _positive(cfg, "max_depth", 3.0)
     weight = _positive(cfg, "weight", 1.0)
-    store = DepthStore(DepthPredictor(net, size, n_meas, buffer), recompute_on_update=recompute, keep_images=recompute)
+    filter_rel = float(get(cfg, "depth_filter_rel", 0.0) or 0.0)
+    filter_views = int(get(cfg, "depth_filter_views", 2))
+    if not 0.0 <= filter_rel < 1.0 or filter_views < 1:
+        raise ConfigError(f"method.depth_filter_rel must be in [0, 1) and method.depth_filter_views >= 1, "
+                          f"got {filter_rel} and {filter_views}")
+    store = DepthStore(DepthPredictor(net, size, n_meas, buffer), recompute_on_update=recompute, keep_images=recompute,
+                       filter_rel=filter_rel, filter_views=filter_views)
 
     def new_reconstruction() -> DVMVSReconstruction:
         return DVMVSReconstruction(
@@ -276,5 +314,6 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
         deintegrator=DVMVSDeintegrator(color=color, weight=weight),
         info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
               "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
-              "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth},
+              "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth,
+              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views},
     )
