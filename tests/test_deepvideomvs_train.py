@@ -90,3 +90,40 @@ def test_cost_volume_loss_config_is_checked():
 
     with pytest.raises(ConfigError, match="cost_volume_loss"):
         make_batch_source([], {"cost_volume_loss": -1})
+
+
+@pytest.mark.slow
+def test_shipped_weights_do_multi_view_stereo_and_beat_the_plane_sweep():
+    """The shipped network must follow the true depth, not predict the training rooms' mean.
+
+    The first shipped weights failed exactly this: their per-keyframe median depth varied
+    by 0.03 m where the ground truth varied by 0.29 m.
+    """
+    import numpy as np
+    import torch
+
+    from livepose.core.datasets.synthetic import SyntheticDataset
+    from livepose.core.training.metrics import depth_errors, mean_depth_errors
+    from livepose.plugins.deepvideomvs.method import load_network
+    from livepose.plugins.deepvideomvs.predictor import DepthPredictor
+
+    torch.set_num_threads(1)
+    net, size, _ = load_network({})
+    scene = SyntheticDataset(scene=0, seed=101, n_frames=90)  # held out: training used seeds 11-14
+    predictor = DepthPredictor(net, size, 2, {"keyframe_pose_distance": 0.1}, with_baseline=True)
+    gt_median, pred_median, ours, sweep = [], [], [], []
+    for i in range(len(scene)):
+        frame = scene.frame(i)
+        _, pred = predictor.process(i, frame.image, frame.intrinsics, frame.gt_pose)
+        if pred is None:
+            continue
+        gt = torch.nn.functional.interpolate(torch.from_numpy(frame.depth)[None, None], size=pred.depth.shape, mode="nearest")[0, 0].numpy()
+        valid = gt > 0.5
+        gt_median.append(np.median(gt[valid]))
+        pred_median.append(np.median(pred.depth[valid]))
+        ours.append(depth_errors(pred.depth, gt))
+        sweep.append(depth_errors(pred.baseline_depth, gt))
+    assert len(gt_median) >= 10
+    assert np.corrcoef(gt_median, pred_median)[0, 1] > 0.5
+    assert np.std(pred_median) > 0.25 * np.std(gt_median)
+    assert mean_depth_errors(ours)["abs_rel"] < mean_depth_errors(sweep)["abs_rel"]
