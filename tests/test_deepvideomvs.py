@@ -427,3 +427,5 @@ def test_depth_filter_drops_disagreeing_pixels_and_stays_exact(tmp_path):
     assert len(other.store.recent) == 2 and np.array_equal(other.store.recent[-1][0], raw_last)
     with pytest.raises(ConfigError, match="depth_filter_rel"):
         _parts(tmp_path, depth_filter_rel=1.5)
+    with pytest.raises(ConfigError, match="expected numbers"):
+        _parts(tmp_path, depth_filter_views="two")

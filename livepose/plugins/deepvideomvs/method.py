@@ -14,7 +14,8 @@ depth is stored, pixels that agree with none of the previous ``depth_filter_view
 predicted depths (within the relative tolerance, at the poses of the time) are dropped.
 WHY: a network that commits to its matches is wrong in places by far more than a voxel,
 and each such pixel puts a floating surface into the TSDF; what is stored is what is
-fused and de-fused, so de-integration stays exact.
+fused and de-fused, so de-integration stays exact. Off by default: with the shipped
+network it cost more completeness than it gained accuracy (docs/deepvideomvs.md).
 
 The depth store is shared by every reconstruction the parts make, so ``from_scratch``
 rebuilds also reuse the depths instead of running the network again.
@@ -295,8 +296,12 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     trunc_voxels = _positive(cfg, "trunc_voxels", 3.0)
     max_depth = _positive(cfg, "max_depth", 3.0)
     weight = _positive(cfg, "weight", 1.0)
-    filter_rel = float(get(cfg, "depth_filter_rel", 0.0) or 0.0)
-    filter_views = int(get(cfg, "depth_filter_views", 2))
+    try:
+        filter_rel = float(get(cfg, "depth_filter_rel", 0.0) or 0.0)
+        filter_views = int(get(cfg, "depth_filter_views", 2))
+    except (TypeError, ValueError):
+        raise ConfigError(f"method.depth_filter_rel / method.depth_filter_views: expected numbers, got "
+                          f"{get(cfg, 'depth_filter_rel', None)!r} and {get(cfg, 'depth_filter_views', None)!r}") from None
     if not 0.0 <= filter_rel < 1.0 or filter_views < 1:
         raise ConfigError(f"method.depth_filter_rel must be in [0, 1) and method.depth_filter_views >= 1, "
                           f"got {filter_rel} and {filter_views}")
