@@ -14,8 +14,8 @@ depth is stored, pixels that agree with none of the previous ``depth_filter_view
 predicted depths (within the relative tolerance, at the poses of the time) are dropped.
 WHY: a network that commits to its matches is wrong in places by far more than a voxel,
 and each such pixel puts a floating surface into the TSDF; what is stored is what is
-fused and de-fused, so de-integration stays exact. Off by default: with the shipped
-network it cost more completeness than it gained accuracy (docs/deepvideomvs.md).
+fused and de-fused, so de-integration stays exact. Off by default: with the newly trained
+networks it cost more completeness than it gained accuracy (docs/deepvideomvs.md).
 
 The depth store is shared by every reconstruction the parts make, so ``from_scratch``
 rebuilds also reuse the depths instead of running the network again.
