@@ -62,7 +62,7 @@ def test_training_two_steps_writes_loadable_weights(tmp_path):
     model = "{" + ",".join(f"{k}:{v}" for k, v in TINY_MODEL.items()).replace(" ", "") + "}"
     cfg = compose("train", [
         "method=atlas", f"method.model={model}", "method.train.frames_per_sample=3", "method.train.window=6",
-        "method.train.crop=[16,16,16]", "method.train.val_samples=1",
+        "method.train.crop=[16,16,16]", "method.train.val_samples=1", "method.train.color_augmentation=true",
         "optim.steps=2", "optim.progress=false", "optim.checkpoint_every=0",
         "data.max_frames=8", "data.val_max_frames=4",
         "data.train_scenes=[{name:synthetic,seed:11,n_frames:16,height:48,width:64}]",
@@ -78,3 +78,19 @@ def test_training_two_steps_writes_loadable_weights(tmp_path):
         train(compose("train", ["method=atlas", "method.train.crop=[10,16,16]"]))
     with pytest.raises(ConfigError, match="does not exist"):
         load_network(tmp_path / "nope.pt")
+
+
+def test_color_jitter_is_per_frame_bounded_and_off_without_parameters():
+    import torch
+
+    from livepose.plugins.atlas.train import jitter_colors
+
+    images = torch.full((2, 3, 4, 5), 128.0)
+    assert jitter_colors(images, None) is images
+    gain = np.array([[1.2, 1.0, 0.8], [1.0, 1.0, 1.0]])
+    out = jitter_colors(images, (gain, np.zeros((2, 1)), np.ones((2, 1))))
+    assert out.shape == images.shape
+    assert float(out[0, 0, 0, 0]) == pytest.approx(128 * 1.2) and float(out[0, 2, 0, 0]) == pytest.approx(128 * 0.8)
+    assert torch.allclose(out[1], images[1])  # the second frame's parameters are the identity
+    bright = jitter_colors(torch.full((1, 3, 2, 2), 250.0), (np.full((1, 3), 1.25), np.full((1, 1), 0.08), np.ones((1, 1))))
+    assert float(bright.max()) == pytest.approx(255.0)  # clipped to the valid range

@@ -25,4 +25,5 @@ train:
   val_samples: 4         # samples per validation scene
   balance: true          # loss: band and free space weighted equally (livepose deviation, see docs)
   mask_unseen: true      # loss: only voxels that got features from the sample's frames
+  color_augmentation: false  # per-frame gain / bias / gamma jitter of the training images (not of validation)
   init: null             # start from these weights (a livepose final.pt)

@@ -44,6 +44,7 @@ DEFAULT_TRAIN = {
     "window": 60,  # a sample's frames come from this many consecutive loaded frames
     "crop": [40, 40, 32],  # finest voxels; multiples of the block size
     "val_samples": 4,
+    "color_augmentation": False,
     "balance": True,  # balance truncation band vs free space in the loss (see model.tsdf_loss)
     "mask_unseen": True,  # score only voxels that got features from the sample's frames
     "init": None,  # start from these weights (a livepose final.pt) instead of random
@@ -211,15 +212,28 @@ def sample_batches(scenes: Sequence[SceneData], params: Mapping[str, Any], rng: 
         centre = np.round(look.mean(axis=0) / params["voxel_size"]).astype(np.int64) - scene.origin
         lo = centre - crop_dims // 2 + rng.integers(-1, 2, 3) * block
         lo = np.clip((lo // block) * block, 0, dims - crop_dims)
-        yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims,
+        color = None
+        if params.get("color_augmentation", False):  # per frame: gain, bias, gamma (exposure / white-balance-like)
+            color = (rng.uniform(0.75, 1.25, (k, 3)), rng.uniform(-0.08, 0.08, (k, 1)), rng.uniform(0.8, 1.25, (k, 1)))
+        yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims, "color": color,
                "balance": bool(params.get("balance", False)), "mask_unseen": bool(params.get("mask_unseen", False))}
+
+
+def jitter_colors(images: torch.Tensor, color: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> torch.Tensor:
+    """(N, 3, h, w) RGB 0..255 with per-frame channel gain (N, 3), bias (N, 1) and gamma (N, 1) applied."""
+    if color is None:
+        return images
+    gain, bias, gamma = (torch.as_tensor(c, dtype=images.dtype)[:, :, None, None] for c in color)
+    x = (images / 255.0 * gain + bias).clamp(0.0, 1.0) ** gamma
+    return x * 255.0
 
 
 def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
     """Atlas loss of one sample (see :func:`livepose.plugins.atlas.model.tsdf_loss`)."""
     scene: SceneData = batch["scene"]
     idx, lo, dims = batch["frames"], batch["lo"], batch["dims"]
-    mean, counts = backproject_dense(net, scene.images[idx], scene.k_feat, scene.poses[idx], scene.origin + lo, dims)
+    images = jitter_colors(scene.images[idx], batch.get("color"))
+    mean, counts = backproject_dense(net, images, scene.k_feat, scene.poses[idx], scene.origin + lo, dims)
     preds = net.forward3d(mean[None])
     targets, masks, valid = [], [], []
     n_scales = len(preds)
@@ -308,7 +322,7 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     def validate(model: torch.nn.Module) -> dict[str, float]:
         out: dict[str, float] = {}
         for scene in val_scenes:
-            gen = sample_batches([scene], params, np.random.default_rng(12345))
+            gen = sample_batches([scene], {**params, "color_augmentation": False}, np.random.default_rng(12345))
             out[f"val_loss[{scene.name}]"] = float(np.mean([float(sample_loss(model, next(gen))[0]) for _ in range(int(params["val_samples"]))]))
         return out
 
