@@ -7,6 +7,14 @@
 - :mod:`livepose.core.training.metrics`: DeepVideoMVS's per-frame depth errors.
 """
 
-from livepose.core.training.harness import FitConfig, FitResult, fit, load_final_weights, recalibrate_batchnorm, seed_everything
+from livepose.core.training.harness import (
+    FitConfig,
+    FitResult,
+    batchnorm_recalibration,
+    fit,
+    load_final_weights,
+    recalibrate_batchnorm,
+    seed_everything,
+)
 
-__all__ = ["FitConfig", "FitResult", "fit", "load_final_weights", "recalibrate_batchnorm", "seed_everything"]
+__all__ = ["FitConfig", "FitResult", "batchnorm_recalibration", "fit", "load_final_weights", "recalibrate_batchnorm", "seed_everything"]

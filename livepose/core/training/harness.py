@@ -13,6 +13,7 @@ the batches the uninterrupted run would have seen.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -27,7 +28,7 @@ import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
 
-__all__ = ["FitConfig", "FitResult", "fit", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
+__all__ = ["FitConfig", "FitResult", "fit", "batchnorm_recalibration", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FINAL_NAME = "final.pt"
@@ -192,16 +193,19 @@ def load_final_weights(path: Path) -> dict:
     return blob
 
 
-def recalibrate_batchnorm(model: torch.nn.Module, forward: Callable[[], Any], n_batches: int) -> int:
-    """Reset every BatchNorm's running statistics and re-estimate them over ``n_batches`` calls.
+def _batchnorms(model: torch.nn.Module) -> list[torch.nn.Module]:
+    return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
 
-    ``forward()`` runs the model on one batch (its output is ignored); it is called in train
-    mode under ``torch.no_grad`` with cumulative averaging (``momentum=None``). Restores the
-    momenta and the previous train/eval mode. Returns the number of BatchNorm layers.
+
+@contextlib.contextmanager
+def batchnorm_recalibration(model: torch.nn.Module) -> Iterator[int]:
+    """Inside: every BatchNorm's running statistics are reset and accumulate as a plain average.
+
+    The model runs in train mode under ``torch.no_grad``; whatever it is run on inside the
+    block becomes the statistics. On exit the momenta and the previous train/eval mode are
+    restored. Yields the number of BatchNorm layers.
     """
-    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
-    if not bns or n_batches <= 0:
-        return len(bns)
+    bns = _batchnorms(model)
     momenta = [m.momentum for m in bns]
     was_training = model.training
     for m in bns:
@@ -210,13 +214,25 @@ def recalibrate_batchnorm(model: torch.nn.Module, forward: Callable[[], Any], n_
     model.train()
     try:
         with torch.no_grad():
-            for _ in range(n_batches):
-                forward()
+            yield len(bns)
     finally:
         for m, mom in zip(bns, momenta):
             m.momentum = mom
         model.train(was_training)
-    return len(bns)
+
+
+def recalibrate_batchnorm(model: torch.nn.Module, forward: Callable[[], Any], n_batches: int) -> int:
+    """Re-estimate every BatchNorm's running statistics over ``n_batches`` calls of ``forward()``.
+
+    ``forward()`` runs the model on one batch (its output is ignored), inside
+    :func:`batchnorm_recalibration`. Returns the number of BatchNorm layers.
+    """
+    if n_batches <= 0 or not _batchnorms(model):
+        return len(_batchnorms(model))
+    with batchnorm_recalibration(model) as n_layers:
+        for _ in range(n_batches):
+            forward()
+    return n_layers
 
 
 def fit(

@@ -35,6 +35,7 @@ import torch
 from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Deintegrator, Frame, Integrator, MethodParts, Reconstruction
+from livepose.core.training import batchnorm_recalibration
 from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
@@ -198,15 +199,9 @@ def recalibrate_batchnorm(model: NeuralRecon, scenes: list[_Scene], n_fragments:
     ``n_fragments`` training fragments forward in train mode without gradients, with a
     cumulative average, then restores the momenta. Returns the fragments used.
     """
-    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    momenta = [m.momentum for m in bns]
-    for m in bns:
-        m.reset_running_stats()
-        m.momentum = None
     rng = np.random.default_rng(seed)
-    model.train()
     used = 0
-    with torch.no_grad():
+    with batchnorm_recalibration(model):
         while used < n_fragments:
             scene = scenes[int(rng.integers(len(scenes)))]
             state = model.new_state()
@@ -217,8 +212,6 @@ def recalibrate_batchnorm(model: NeuralRecon, scenes: list[_Scene], n_fragments:
                 model.process_fragment(state, torch.from_numpy(np.stack([f.image for f in frames])),
                                        np.stack([f.intrinsics for f in frames]), call.poses)
                 used += 1
-    for m, mom in zip(bns, momenta):
-        m.momentum = mom
     model.eval()
     return used
 
