@@ -204,6 +204,9 @@ class MethodSpec:
         deintegration: ``"exact"`` (linear, F- is the exact inverse), ``"learned"``
             (a network approximates F-) or ``"none"``.
         needs_depth: True when the method consumes sensor depth (``rgbd``).
+        z_up: True when the method's networks assume a z-up world (3D priors learned on
+            gravity-aligned rooms: Atlas, NeuralRecon); ``livepose run``'s default
+            ``align_gravity=auto`` then rotates a scene whose up is off +z.
         train: for learned methods, ``train(cfg)`` runs ``livepose train method=<name>``
             with the whole composed train config; returns a dict of final figures.
     """
@@ -213,6 +216,7 @@ class MethodSpec:
     build: Callable[[Mapping[str, Any]], MethodParts]
     deintegration: Literal["exact", "learned", "none"] = "exact"
     needs_depth: bool = False
+    z_up: bool = False
     train: Optional[Callable[[Mapping[str, Any]], Any]] = None
 
     def __post_init__(self) -> None:

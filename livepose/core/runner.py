@@ -51,6 +51,47 @@ def _estimates_by_step(stream: Any, n: int) -> dict[int, dict[int, np.ndarray]]:
     return out
 
 
+#: ``align_gravity=auto`` leaves a scene whose estimated up is this close to +z as it is
+AUTO_ALIGN_DEGREES = 10.0
+
+
+def _align_gravity(mode: Any, method_spec: Any, dataset: Any, stream: Any) -> tuple[Any, Any]:
+    """Re-express the dataset's ground truth and every stream estimate in a z-up world.
+
+    ``mode``: true | false | auto (align when the method is ``z_up`` and the scene's up is
+    more than :data:`AUTO_ALIGN_DEGREES` off +z). The stream is made from the original
+    dataset first, so a simulated stream carries the same physical errors with and
+    without alignment; up comes from the GT poses, or from the stream's estimates when
+    the dataset has none.
+    """
+    from livepose.core.datasets.aligned import GravityAligned, estimate_up, rotation_to_z_up, transform_poses
+    from livepose.core.posestream.stream import PoseStream
+
+    if mode not in (True, False, "auto"):
+        raise ConfigError(f"align_gravity: expected true, false or auto, got {mode!r}")
+    if mode is False or (mode == "auto" and not method_spec.z_up):
+        return dataset, stream
+    gt = dataset.gt_poses
+    if np.isfinite(gt).all(axis=(1, 2)).sum() >= 3:
+        up = estimate_up(gt, f"{dataset.describe()} ground-truth poses")
+    else:
+        up = estimate_up(stream.poses, "the pose stream's estimates")
+    angle = math.degrees(math.acos(float(np.clip(up[2], -1.0, 1.0))))
+    if mode == "auto" and angle <= AUTO_ALIGN_DEGREES:
+        return dataset, stream
+    T = rotation_to_z_up(up)
+    log.info("align_gravity=%s: up %s -> +z (rotation %.1f deg)", mode, np.round(up, 3).tolist(), angle)
+    aligned = PoseStream(stream.issued, stream.frame, transform_poses(T, stream.poses),
+                         dict(stream.meta, align_gravity=T.tolist()))
+    return GravityAligned(dataset, T), aligned
+
+
+def _is_aligned(dataset: Any) -> bool:
+    from livepose.core.datasets.aligned import GravityAligned
+
+    return isinstance(dataset, GravityAligned)
+
+
 def _mean(values: list[float]) -> Optional[float]:
     return float(np.mean(values)) if values else None
 
@@ -84,6 +125,7 @@ def _identity(cfg: Any, dataset: Any, n: int) -> dict[str, Any]:
         "dataset": get(cfg, "dataset.name"),
         "scene": getattr(dataset, "scene", ""),
         "n_frames": n,
+        "align_gravity": get(cfg, "align_gravity", "auto"),
     }
 
 
@@ -124,6 +166,7 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     if method_spec.needs_depth and not dataset.has_depth:
         raise ConfigError(f"method={method_name} needs sensor depth, but dataset {dataset.describe()} has none")
     stream = plugins.get_posestream(str(get(cfg, "posestream.name"))).make(get(cfg, "posestream"), dataset)
+    dataset, stream = _align_gravity(get(cfg, "align_gravity", "auto"), method_spec, dataset, stream)
     strategy = make_strategy(get(cfg, "strategy"))
     parts = method_spec.build(get(cfg, "method"))
     parts.info.setdefault("name", method_name)
@@ -299,6 +342,7 @@ def _metrics(cfg, dataset, method_name, parts, strategy_name, session, evaluator
         "dataset": get(cfg, "dataset.name"),
         "scene": getattr(dataset, "scene", ""),
         "posestream": get(cfg, "posestream.name"),
+        "align_gravity": _is_aligned(dataset),
     }
     for k in METRIC_KEYS:
         out[k] = summary.get(k)

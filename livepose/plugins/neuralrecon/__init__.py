@@ -29,6 +29,7 @@ def register_methods():
             build=_build,
             deintegration="learned",
             needs_depth=False,
+            z_up=True,
             train=_train,
         )
     ]
