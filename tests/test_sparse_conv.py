@@ -11,6 +11,7 @@ from livepose.core.nn.sparse import (
     dense_reference,
     torchsparse_kernel_to_dense,
     torchsparse_offsets,
+    unique_coords,
 )
 
 
@@ -112,3 +113,20 @@ def test_bad_configurations_are_rejected():
         SparseConv3d(3, 2)(_random_sites(10, 2))
     with pytest.raises(ValueError, match="not a cube"):
         torchsparse_kernel_to_dense(torch.zeros(26, 2, 2))
+
+
+@pytest.mark.parametrize("n", [0, 1, 300, 4000])
+def test_unique_coords_matches_torch_unique_rows(n):
+    g = torch.Generator().manual_seed(n)
+    c = torch.randint(-(2**19), 2**19, (n, 3), generator=g)
+    c[: n // 2] = torch.randint(-5, 5, (n // 2, 3), generator=g)  # many repeats
+    c = torch.cat([c, c[: n // 3]])
+    ref, ref_inv = torch.unique(c, dim=0, return_inverse=True)
+    got, got_inv = unique_coords(c, return_inverse=True)
+    assert torch.equal(got, ref) and torch.equal(got_inv, ref_inv)
+    assert torch.equal(unique_coords(c), ref)
+
+
+def test_unique_coords_out_of_range_is_named():
+    with pytest.raises(ValueError, match=r"coordinates must lie in \[-2\^19, 2\^19\), got \[0, 524288\]"):
+        unique_coords(torch.tensor([[0, 0, 2**19]]))

@@ -40,6 +40,7 @@ __all__ = [
     "SparseBatchNorm",
     "SparseReLU",
     "sparse_cat",
+    "unique_coords",
     "dense_reference",
     "torchsparse_kernel_to_dense",
     "torchsparse_offsets",
@@ -53,6 +54,30 @@ def encode(coords: torch.Tensor) -> torch.Tensor:
     """(N, 3) int64 coordinates in [-2^19, 2^19) -> (N,) unique int64 keys."""
     c = coords.long() + _SHIFT
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def decode(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`encode`: (N,) keys -> (N, 3) int64 coordinates."""
+    mask = (1 << _BITS) - 1
+    return torch.stack([(keys >> (2 * _BITS)) & mask, (keys >> _BITS) & mask, keys & mask], 1) - _SHIFT
+
+
+def unique_coords(coords: torch.Tensor, return_inverse: bool = False):
+    """``torch.unique(coords, dim=0)`` for (N, 3) integer coordinates, same order and inverse.
+
+    Why: ``unique(dim=0)`` sorts rows with per-row tensor ops and took ~40 % of a
+    NeuralRecon fragment pass; one 1-D unique over the packed keys gives the same
+    lexicographic order (the packing is monotone per component) at a fraction of the cost.
+    """
+    c = coords.long()
+    if c.numel() and (int(c.min()) < -_SHIFT or int(c.max()) >= _SHIFT):
+        raise ValueError(f"unique_coords: coordinates must lie in [-2^{_BITS - 1}, 2^{_BITS - 1}), "
+                         f"got [{int(c.min())}, {int(c.max())}]")
+    keys = encode(c)
+    if return_inverse:
+        uniq, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+        return decode(uniq), inverse
+    return decode(torch.unique(keys, sorted=True))
 
 
 class CoordIndex:
@@ -178,7 +203,7 @@ class SparseConv3d(nn.Module):
         elif self.stride == 2:
             key = ("down", s)
             if key not in x.cache:
-                parents = torch.unique(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s), dim=0)
+                parents = unique_coords(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s))
                 coarse = SparseTensor(parents, x.feats.new_zeros(0), 2 * s)
                 table = _neighbour_table(x.index(), parents, _offsets(2, False), s)
                 x.cache[key] = (coarse, table)
@@ -242,7 +267,7 @@ def dense_reference(conv: SparseConv3d, x: SparseTensor, target: Optional[Sparse
         coords, step = target.coords, s // 2
     elif conv.stride == 2:
         out = F.conv3d(dense, w, stride=2)
-        coords = torch.unique(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s), dim=0)
+        coords = unique_coords(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s))
         step = 2 * s
     else:
         out = F.conv3d(dense, w, padding=conv.kernel_size // 2)

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from livepose.core.errors import ConfigError
-from livepose.core.nn.sparse import SparseTensor
+from livepose.core.nn.sparse import SparseTensor, unique_coords
 from livepose.plugins.neuralrecon.backbone import MnasMulti, normalise_image
 from livepose.plugins.neuralrecon.geometry import back_project, place_fragment_volume
 from livepose.plugins.neuralrecon.sparse_net import SPVCNN, ConvGRU
@@ -297,7 +297,7 @@ class NeuralRecon(nn.Module):
             g_c, g_f = state.hidden_coords[i], state.hidden_feats[i]
             rel = g_c - torch.div(origin_t, interval, rounding_mode="floor")
             inside = ((rel >= 0) & (rel < n_i)).all(1)
-            sites, inv = torch.unique(torch.cat([g_c[inside], level_coords]), dim=0, return_inverse=True)
+            sites, inv = unique_coords(torch.cat([g_c[inside], level_coords]), return_inverse=True)
             n_g = int(inside.sum())
             h = x.new_zeros(sites.shape[0], x.shape[1])
             h[inv[:n_g]] = g_f[inside].to(h.dtype)
