@@ -18,7 +18,7 @@ save_meshes: true               # mesh_final.ply and gt_final.ply in the run dir
 resume: null                    # path of a session checkpoint to resume from
 checkpoint_every: 0             # save a session checkpoint every N time steps (0 = never)
 align_gravity: auto             # true: rotate the scene (GT and every pose estimate) so its "up" is +z | false | auto:
-                                # only for z-up methods (atlas, neuralrecon: trained on z-up rooms) and scenes whose up
+                                # only for z-up methods (atlas: trained on z-up rooms, MethodSpec.z_up) and scenes whose up
                                 # is > 10 deg off +z (the hololens sample is y-up). docs/data.md
 warmup: true                    # integrate one frame into a throwaway scene first, so JIT/first-call costs stay out of latencies
 

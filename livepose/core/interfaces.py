@@ -205,7 +205,7 @@ class MethodSpec:
             (a network approximates F-) or ``"none"``.
         needs_depth: True when the method consumes sensor depth (``rgbd``).
         z_up: True when the method's networks assume a z-up world (3D priors learned on
-            gravity-aligned rooms: Atlas, NeuralRecon); ``livepose run``'s default
+            gravity-aligned rooms: Atlas); ``livepose run``'s default
             ``align_gravity=auto`` then rotates a scene whose up is off +z.
         train: for learned methods, ``train(cfg)`` runs ``livepose train method=<name>``
             with the whole composed train config; returns a dict of final figures.

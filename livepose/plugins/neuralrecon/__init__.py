@@ -29,7 +29,9 @@ def register_methods():
             build=_build,
             deintegration="learned",
             needs_depth=False,
-            z_up=True,
+            # not z_up: its fragment volume sits on the floor (z_placement) in training, a prior a
+            # scene without a known floor cannot give; aligning the hololens sample lowered F
+            # (docs/neuralrecon.md)
             train=_train,
         )
     ]
