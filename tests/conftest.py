@@ -40,6 +40,21 @@ def dvmvs_weights_dir() -> Path:
     return _require(SHARED / "weights" / "deepvideomvs")
 
 
+@pytest.fixture
+def keep_logging():
+    """hydra points the root logger at the run directory and the captured stderr; undo that.
+
+    Modules that start runs use it for every test: ``pytestmark = pytest.mark.usefixtures("keep_logging")``.
+    """
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
+
+
 @pytest.fixture(autouse=True)
 def _fresh_plugin_manager():
     """Each test starts from the installed plugins only."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 import pytest
@@ -22,14 +21,7 @@ TINY = ["dataset.n_frames=80", "dataset.height=120", "dataset.width=160", "metho
 TIMING_KEYS = {"wall_s", "recon_s", "eval_s", "latency_new_ms", "latency_update_ms", "memory_bytes"}
 
 
-@pytest.fixture(autouse=True)
-def _keep_logging():
-    """hydra points the root logger at the run directory and the captured stderr; undo that."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    root.handlers[:] = handlers
-    root.setLevel(level)
+pytestmark = pytest.mark.usefixtures("keep_logging")
 
 
 def test_unknown_method_lists_the_installed_ones(capsys):
