@@ -103,3 +103,41 @@ def test_context_calls_build_the_scene_without_supervision():
     loss, figures = run_episode(rec, _Scene(_Cache(), calls), calls, max_depth=3.0, n_context=1)
     assert [g is None for _, g in rec.gts] == [True, False]
     assert figures == {"loss_new": 2.0}
+
+
+def test_chain_episodes_replay_earlier_updates_and_only_remove_what_they_hold():
+    from livepose.core.datasets import open_dataset
+    from livepose.core.posestream import make_posestream
+    from livepose.plugins.neuralrecon.train import make_chain_episodes
+
+    dataset = open_dataset({"name": "synthetic", "n_frames": 400, "height": 60, "width": 80})
+    stream = make_posestream({"name": "simulated", "preset": "scannet_like", "seed": 0}, dataset)
+    trace = record_trace(stream, 400)
+    short = make_episodes(trace)
+    chains = make_chain_episodes(trace, 8)
+    assert len(chains) == len(short) > 5
+    with_earlier_updates = 0
+    for ep in chains:
+        *context, deint, reint = ep
+        assert deint.op == "deintegrate" and reint.op == "integrate" and deint.frames == reint.frames
+        held: dict = {}
+        for c in context:
+            if c.op == "integrate":
+                held[frozenset(c.frames)] = c.poses
+            else:
+                assert frozenset(c.frames) in held  # never removes a bundle the episode does not hold
+                del held[frozenset(c.frames)]
+        # the target is held with exactly the poses it is de-integrated with
+        np.testing.assert_array_equal(held[frozenset(deint.frames)], deint.poses)
+        with_earlier_updates += any(c.op == "deintegrate" for c in context)
+    assert with_earlier_updates > len(chains) // 3  # G- meets states that went through G- before
+    assert max(len(ep) for ep in chains) > max(len(ep) for ep in short)
+
+
+def test_a_bad_chain_length_is_named():
+    from livepose.core.config import compose
+    from livepose.core.errors import ConfigError
+    from livepose.plugins.neuralrecon.train import train
+
+    with pytest.raises(ConfigError, match="method.train.chain_calls: expected an integer >= 0, got -1"):
+        train(compose("train", ["method=neuralrecon", "method.train.chain_calls=-1"]))

@@ -12,6 +12,8 @@ train:
   posestream: {name: simulated, preset: scannet_like, seed: 0}   # the dynamic poses the trace is recorded with
   filter: null        # scheduler filter settings for the trace (null = filter/default: 9 keyframes, 0.45 m)
   update_fraction: 0.7  # share of episodes that de-integrate and re-integrate a bundle
+  chain_calls: 0        # 0: an update episode is context bundle + target + G- + G+; N > 0: replay the N trace calls
+                        # before the update (no loss, earlier updates included), supervise G- and G+ only
   init: null          # start from these weights (a final.pt)
   model:              # the network trained on the CPU (NeuralReconConfig); the original is 640x480, 96^3 at 4 cm, width 1
     image_height: 96

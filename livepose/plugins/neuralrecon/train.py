@@ -39,7 +39,7 @@ from livepose.core.training import batchnorm_recalibration
 from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
-__all__ = ["Call", "record_trace", "make_episodes", "run_episode", "train"]
+__all__ = ["Call", "record_trace", "make_episodes", "make_chain_episodes", "run_episode", "train"]
 
 
 @dataclass
@@ -108,14 +108,52 @@ def make_episodes(trace: list[Call]) -> list[list[Call]]:
     return episodes
 
 
-class _Scene:
-    """A training scene: frames at the network size, its trace and its episodes."""
+def make_chain_episodes(trace: list[Call], chain_calls: int) -> list[list[Call]]:
+    """Update episodes that replay the trace before the update, so G- meets a worked state.
 
-    def __init__(self, cache: Any, trace: list[Call]) -> None:
+    For every de-integration followed by its re-integration: the (up to) ``chain_calls``
+    trace calls before it, extended back to the target bundle's own integration, then the
+    two update calls. A de-integration in that window of a bundle integrated before the
+    window is dropped (the episode starts from an empty scene); its re-integration then
+    integrates the bundle afresh. Only the last two calls are supervised.
+    """
+    episodes = []
+    for j, call in enumerate(trace):
+        if call.op != "deintegrate" or j + 1 >= len(trace) or trace[j + 1].op != "integrate":
+            continue
+        key = frozenset(call.frames)
+        last = next((i for i in range(j - 1, -1, -1)
+                     if trace[i].op == "integrate" and frozenset(trace[i].frames) == key), None)
+        if last is None:
+            continue
+        held: set = set()
+        calls: list[Call] = []
+        for c in trace[min(max(0, j - int(chain_calls)), last): j]:
+            k = frozenset(c.frames)
+            if c.op == "integrate":
+                held.add(k)
+                calls.append(c)
+            elif k in held:
+                held.discard(k)
+                calls.append(c)
+        episodes.append(calls + [call, trace[j + 1]])
+    return episodes
+
+
+class _Scene:
+    """A training scene: frames at the network size, its trace and its episodes.
+
+    ``chain_calls`` 0: the short update episodes of :func:`make_episodes` (supervised: the
+    target's integration, de-integration, re-integration); > 0: those of
+    :func:`make_chain_episodes` (supervised: the last two calls).
+    """
+
+    def __init__(self, cache: Any, trace: list[Call], chain_calls: int = 0) -> None:
         self.cache = cache
         self.trace = trace
         self.integrations = [i for i, c in enumerate(trace) if c.op == "integrate"]
-        self.updates = make_episodes(trace)
+        self.updates = make_chain_episodes(trace, chain_calls) if chain_calls > 0 else make_episodes(trace)
+        self.n_supervised = 2 if chain_calls > 0 else 3
 
 
 def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float,
@@ -161,7 +199,7 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
 
 
 def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mapping[str, Any], filter_cfg: Any,
-          max_frames: Optional[int]) -> _Scene:
+          max_frames: Optional[int], chain_calls: int = 0) -> _Scene:
     from livepose.core.datasets import open_dataset
     from livepose.core.plugins import get_posestream
     from livepose.core.training.data import SceneCache
@@ -172,7 +210,7 @@ def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mappin
     trace = record_trace(stream, n, filter_cfg)
     if not trace:
         raise ConfigError(f"training scene {dict(cfg_node)}: the scheduler issued no bundle in {n} frames")
-    return _Scene(SceneCache(dataset, size), trace)
+    return _Scene(SceneCache(dataset, size), trace, chain_calls)
 
 
 def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene]) -> dict:
@@ -254,9 +292,13 @@ def train(cfg: Any) -> dict:
     posestream = dict(tcfg.get("posestream") or {"name": "simulated", "preset": "scannet_like"})
     filter_cfg = tcfg.get("filter")
     p_update = float(tcfg.get("update_fraction", 0.7))
+    chain_calls = tcfg.get("chain_calls", 0)
+    if isinstance(chain_calls, bool) or not isinstance(chain_calls, int) or chain_calls < 0:
+        raise ConfigError(f"method.train.chain_calls: expected an integer >= 0, got {chain_calls!r}")
     torch.set_num_threads(int(get(cfg, "optim.threads", 1) or 1))
     t0 = time.monotonic()
-    scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.max_frames")) for c in scene_configs(get(cfg, "data.train_scenes"))]
+    scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.max_frames"), chain_calls)
+              for c in scene_configs(get(cfg, "data.train_scenes"))]
     val_scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.val_max_frames"))
                   for c in scene_configs(get(cfg, "data.val_scenes"))]
     prep_seconds = time.monotonic() - t0
@@ -273,7 +315,7 @@ def train(cfg: Any) -> dict:
             scene = scenes[s]
             if scene.updates and rng.random() < p_update:
                 calls = scene.updates[int(rng.integers(len(scene.updates)))]
-                yield s, calls, len(calls) - 3  # the context bundle builds the scene, unsupervised
+                yield s, calls, len(calls) - scene.n_supervised  # the context builds the scene, unsupervised
             else:
                 k = int(rng.integers(len(scene.integrations)))
                 first = max(0, k - int(rng.integers(1, 3)))
