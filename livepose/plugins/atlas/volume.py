@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from livepose.core.errors import DataFormatError
+from livepose.core.nn.sparse import unique_coords
 
 __all__ = ["BlockFeatureVolume", "backproject_frame", "frustum_voxels"]
 
@@ -186,7 +187,7 @@ class BlockFeatureVolume:
         keys = torch.div(ijk, b, rounding_mode="floor")
         local = ijk - keys * b
         lin = (local[:, 0] * b + local[:, 1]) * b + local[:, 2]
-        uniq, inverse = torch.unique(keys, dim=0, return_inverse=True)
+        uniq, inverse = unique_coords(keys, return_inverse=True)
         key_list = [tuple(int(v) for v in row) for row in uniq.tolist()]
         if sign > 0:
             n_new = sum(1 for k in key_list if k not in self._slots)

@@ -96,12 +96,17 @@ def record_trace(stream: Any, n_frames: int, filter_cfg: Any = None) -> list[Cal
     return log
 
 
+def _updates(trace: list[Call]):
+    """(j, call): every de-integration at trace[j] whose re-integration follows it."""
+    for j, call in enumerate(trace):
+        if call.op == "deintegrate" and j + 1 < len(trace) and trace[j + 1].op == "integrate":
+            yield j, call
+
+
 def make_episodes(trace: list[Call]) -> list[list[Call]]:
     """Every update episode the trace offers (see the module docstring)."""
     episodes = []
-    for j, call in enumerate(trace):
-        if call.op != "deintegrate" or j + 1 >= len(trace) or trace[j + 1].op != "integrate":
-            continue
+    for j, call in _updates(trace):
         target = Call("integrate", call.frames, call.poses)
         ctx = next((c for c in reversed(trace[:j]) if c.op == "integrate" and set(c.frames) != set(call.frames)), None)
         episodes.append(([ctx] if ctx is not None else []) + [target, call, trace[j + 1]])
@@ -118,9 +123,7 @@ def make_chain_episodes(trace: list[Call], chain_calls: int) -> list[list[Call]]
     integrates the bundle afresh. Only the last two calls are supervised.
     """
     episodes = []
-    for j, call in enumerate(trace):
-        if call.op != "deintegrate" or j + 1 >= len(trace) or trace[j + 1].op != "integrate":
-            continue
+    for j, call in _updates(trace):
         key = frozenset(call.frames)
         last = next((i for i in range(j - 1, -1, -1)
                      if trace[i].op == "integrate" and frozenset(trace[i].frames) == key), None)
