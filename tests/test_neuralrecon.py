@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from livepose.core.errors import ConfigError
+from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Bundle, Frame
 from livepose.plugins.neuralrecon.backbone import MnasMulti, normalise_image
 from livepose.plugins.neuralrecon.geometry import back_project, fuse_tsdf_at, place_fragment_volume, view_frustum_corners
@@ -14,6 +14,7 @@ from livepose.plugins.neuralrecon.method import NeuralReconScene, build
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, level_loss
 from livepose.plugins.neuralrecon.sparse_net import SPVCNN, ConvGRU, devoxelize
 from livepose.core.nn.sparse import SparseTensor
+from livepose.core.nn.sparse import encode as sparse_keys
 
 SMALL = dict(image_width=64, image_height=64, n_vox=16, voxel_size=0.1, width=0.25, alpha=0.5)
 
@@ -246,3 +247,96 @@ def test_bad_weights_files_name_the_file(tmp_path):
     torch.save({"state_dict": {"backbone2d.out1.weight": torch.zeros(1)}, "meta": {"model": SMALL}}, wrong)
     with pytest.raises(DataFormatError, match="do not fit"):
         load_model(wrong)
+
+
+def _site_sets(state) -> list[set]:
+    return [set(map(tuple, c.tolist())) for c in state.hidden_coords]
+
+
+def _dense_model(seed: int) -> NeuralRecon:
+    """Untrained, with the heads biased so every level refines everywhere and every TSDF is near."""
+    torch.manual_seed(seed)
+    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
+    with torch.no_grad():
+        for head in model.neucon_net.occ_preds:
+            head.bias.fill_(5.0)
+        for head in model.neucon_net.tsdf_preds:
+            head.weight.zero_()
+            head.bias.fill_(0.3)
+    return model
+
+
+def test_exact_site_removal_leaves_the_sites_of_the_remaining_bundles():
+    model = _dense_model(3)
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})
+    assert parts.info["exact_site_removal"] is True
+    parts.integrator.model = parts.deintegrator.model = model
+    frames = [Frame(i, img, K64) for i, img in enumerate(_images(8))]
+    a = Bundle(0, frames[:4], _poses(4))
+    b_poses = _poses(4)
+    b_poses[:, 0, 3] += 0.8  # half a volume along x: B shares sites with A and has its own
+    b = Bundle(1, frames[4:], b_poses)
+    only_a = NeuralReconScene(model)
+    parts.integrator.integrate(only_a, a)
+    scene = NeuralReconScene(model)
+    parts.integrator.integrate(scene, a)
+    parts.integrator.integrate(scene, b)
+    assert all(len(ab) > len(x) for ab, x in zip(_site_sets(scene.state), _site_sets(only_a.state)))
+    # counts: sites of A's volume only count 1, shared ones 2
+    assert {int(c) for c in scene.state.site_counts[0].unique()} == {1, 2}
+    parts.deintegrator.deintegrate(scene, b)
+    # the site set is exactly A's, at every level; G- rewrote the shared sites' features
+    assert _site_sets(scene.state) == _site_sets(only_a.state)
+    assert set(map(tuple, scene.state.tsdf_coords.tolist())) == set(map(tuple, only_a.state.tsdf_coords.tolist()))
+    assert [int(c.max()) for c in scene.state.site_counts] == [1, 1, 1]
+    assert list(scene.state.bundle_sites) == [0]
+    order = lambda st: torch.argsort(sparse_keys(st.hidden_coords[0]))  # noqa: E731 - same sites, same order
+    assert not torch.allclose(scene.state.hidden_feats[0][order(scene.state)], only_a.state.hidden_feats[0][order(only_a.state)])
+    # re-integration records again; a saved state keeps the bookkeeping
+    parts.integrator.integrate(scene, b)
+    other = NeuralReconScene(model)
+    other.load_state_dict(scene.state_dict())
+    parts.deintegrator.deintegrate(other, b)
+    assert _site_sets(other.state) == _site_sets(only_a.state)
+
+
+def test_without_site_removal_the_removed_bundle_keeps_its_sites():
+    model = _dense_model(3)
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL})
+    assert parts.info["exact_site_removal"] is False
+    parts.integrator.model = parts.deintegrator.model = model
+    frames = [Frame(i, img, K64) for i, img in enumerate(_images(8))]
+    b_poses = _poses(4)
+    b_poses[:, 0, 3] += 0.8
+    scene = NeuralReconScene(model)
+    parts.integrator.integrate(scene, Bundle(0, frames[:4], _poses(4)))
+    sites_a = _site_sets(scene.state)
+    b = Bundle(1, frames[4:], b_poses)
+    parts.integrator.integrate(scene, b)
+    sites_ab = _site_sets(scene.state)
+    parts.deintegrator.deintegrate(scene, b)
+    assert _site_sets(scene.state) == sites_ab != sites_a
+    assert not scene.state.tracked and not scene.state.bundle_sites
+
+
+def test_old_scene_states_load_untracked_and_bad_counts_are_named():
+    model = _dense_model(4)
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})
+    parts.integrator.model = parts.deintegrator.model = model
+    frames = [Frame(i, img, K64) for i, img in enumerate(_images(4))]
+    bundle = Bundle(0, frames, _poses(4))
+    scene = NeuralReconScene(model)
+    parts.integrator.integrate(scene, bundle)
+    state = scene.state_dict()
+    old = {k: state[k] for k in ("hidden_coords", "hidden_feats", "tsdf_coords", "tsdf_values")}
+    loaded = NeuralReconScene(model)
+    loaded.load_state_dict(old)
+    assert not loaded.state.tracked
+    n = [c.shape[0] for c in loaded.state.hidden_coords]
+    parts.deintegrator.deintegrate(loaded, bundle)  # no record: G- only, nothing deleted
+    assert [c.shape[0] for c in loaded.state.hidden_coords] == n
+    bad = dict(state, site_counts=[c[:-1] for c in state["site_counts"]])
+    with pytest.raises(DataFormatError, match="site_counts"):
+        NeuralReconScene(model).load_state_dict(bad)
+    with pytest.raises(ConfigError, match="method.exact_site_removal"):
+        build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": "yes"})

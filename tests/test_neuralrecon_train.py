@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from livepose.core.errors import ConfigError
 from livepose.core.posestream.stream import PoseStream
 from livepose.core.training.data import TrainFrame
 from livepose.plugins.neuralrecon.train import Call, _Scene, make_episodes, record_trace, run_episode
@@ -67,13 +68,15 @@ class _Recorder:
 
     def __init__(self) -> None:
         self.gts = []
+        self.keys = []
 
     def new_state(self):
         return None
 
-    def process_fragment(self, state, images, ks, poses, mode, gt=None):
+    def process_fragment(self, state, images, ks, poses, mode, gt=None, key=None):
         pts = np.array([[0, 0, 1.95], [0, 0, 0.5]])
         self.gts.append((mode, None if gt is None else gt(2, pts)))
+        self.keys.append(key)
 
         class R:
             loss = torch.tensor(float(len(self.gts)), requires_grad=True)
@@ -95,6 +98,17 @@ def test_each_step_is_supervised_with_the_live_gt_of_that_moment():
     assert near_wall == pytest.approx([0.05 / 0.3, 0.05 / 0.3, 0.05 / 0.3, 1.0, 0.05 / 0.3], rel=1e-5)
     assert set(figures) == {"loss_new", "loss_deint", "loss_reint"}
     assert figures["loss_reint"] == 5.0 and float(loss.detach()) == pytest.approx(3.0)
+
+
+def test_episodes_key_their_calls_by_bundle_only_with_exact_site_removal():
+    a, b = (0, 1), (2, 3)
+    calls = [Call("integrate", a, _moving_poses(2, 0.0)), Call("integrate", b, _moving_poses(2, 0.0)),
+             Call("deintegrate", b, _moving_poses(2, 0.0)), Call("integrate", b, _moving_poses(2, 0.1))]
+    plain, keyed = _Recorder(), _Recorder()
+    run_episode(plain, _Scene(_Cache(), calls), calls, max_depth=3.0)
+    run_episode(keyed, _Scene(_Cache(), calls), calls, max_depth=3.0, n_context=1, exact_site_removal=True)
+    assert plain.keys == [None] * 4
+    assert keyed.keys == [frozenset(a), frozenset(b), frozenset(b), frozenset(b)]
 
 
 def test_context_calls_build_the_scene_without_supervision():
@@ -141,3 +155,29 @@ def test_a_bad_chain_length_is_named():
 
     with pytest.raises(ConfigError, match="method.train.chain_calls: expected an integer >= 0, got -1"):
         train(compose("train", ["method=neuralrecon", "method.train.chain_calls=-1"]))
+
+
+@pytest.mark.slow
+def test_livepose_train_tiny_run_with_exact_site_removal_writes_loadable_weights(tmp_path):
+    from livepose.core.config import compose
+    from livepose.plugins.neuralrecon.method import load_model
+    from livepose.plugins.neuralrecon.train import train
+
+    tiny = "{image_height:32,image_width:32,n_vox:16,voxel_size:0.16,alpha:0.5,width:0.25,max_depth:3.0," \
+           "z_placement:floor,floor_z:-0.2,train_num_sample:[64,256,1024]}"
+    cfg = compose("train", [
+        "method=neuralrecon", f"method.train.model={tiny}", "method.exact_site_removal=true",
+        "method.train.update_fraction=1.0",
+        "optim.steps=2", "optim.progress=false", "optim.checkpoint_every=0",
+        "data.train_scenes=[{name:synthetic,seed:11,n_frames:120,height:48,width:64}]",
+        "data.val_scenes=[{name:synthetic,seed:101,n_frames:120,height:48,width:64}]", "data.val_max_frames=120",
+        f"out_dir={tmp_path / 'run'}", f"export={tmp_path / 'exported.pt'}",
+    ])
+    result = train(cfg)
+    assert result["steps"] == 2 and np.isfinite(result["final_loss"]) and result["update_episodes"] > 0
+    model = load_model(tmp_path / "exported.pt")
+    assert model.cfg.n_vox == 16
+    blob = torch.load(tmp_path / "exported.pt", weights_only=True)
+    assert blob["meta"]["exact_site_removal"] is True
+    with pytest.raises(ConfigError, match="method.exact_site_removal"):
+        train(compose("train", ["method=neuralrecon", "method.exact_site_removal=1"]))

@@ -37,7 +37,9 @@ class NeuralReconScene(Reconstruction):
     def state_dict(self) -> dict[str, Any]:
         s = self.state
         return {"hidden_coords": [c.clone() for c in s.hidden_coords], "hidden_feats": [f.clone() for f in s.hidden_feats],
-                "tsdf_coords": s.tsdf_coords.clone(), "tsdf_values": s.tsdf_values.clone()}
+                "tsdf_coords": s.tsdf_coords.clone(), "tsdf_values": s.tsdf_values.clone(),
+                "site_counts": [c.clone() for c in s.site_counts], "tracked": s.tracked,
+                "bundle_sites": {k: [[t.clone() for t in rec] for rec in v] for k, v in s.bundle_sites.items()}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         n = len(self.model.channels)
@@ -46,9 +48,16 @@ class NeuralReconScene(Reconstruction):
                 raise DataFormatError(f"neuralrecon scene state: missing {key!r}")
         if len(state["hidden_coords"]) != n or len(state["hidden_feats"]) != n:
             raise DataFormatError(f"neuralrecon scene state: expected {n} levels of hidden state")
+        counts = state.get("site_counts")  # absent in states saved before site bookkeeping
+        if counts is not None and (len(counts) != n or any(len(c) != len(h) for c, h in zip(counts, state["hidden_coords"]))):
+            raise DataFormatError("neuralrecon scene state: site_counts must hold one count per hidden site and level")
         self.state = SceneState([torch.as_tensor(c).long() for c in state["hidden_coords"]],
                                 [torch.as_tensor(f).float() for f in state["hidden_feats"]],
-                                torch.as_tensor(state["tsdf_coords"]).long(), torch.as_tensor(state["tsdf_values"]).float())
+                                torch.as_tensor(state["tsdf_coords"]).long(), torch.as_tensor(state["tsdf_values"]).float(),
+                                site_counts=[torch.as_tensor(c).int() for c in counts] if counts is not None else [],
+                                bundle_sites={k: [[torch.as_tensor(t).long() for t in rec] for rec in v]
+                                              for k, v in dict(state.get("bundle_sites") or {}).items()},
+                                tracked=bool(state.get("tracked", False)))
 
     def memory_bytes(self) -> int:
         return self.state.memory_bytes()
@@ -63,8 +72,9 @@ def _check_scene(reconstruction: Reconstruction) -> NeuralReconScene:
 class _FragmentRunner:
     mode = "integrate"
 
-    def __init__(self, model: NeuralRecon) -> None:
+    def __init__(self, model: NeuralRecon, exact_site_removal: bool = False) -> None:
         self.model = model
+        self.exact_site_removal = exact_site_removal
 
     def _run(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
         scene = _check_scene(reconstruction)
@@ -73,7 +83,8 @@ class _FragmentRunner:
         images, ks = self.model.prepare_views([f.image for f in bundle.frames], [f.intrinsics for f in bundle.frames])
         self.model.eval()
         with torch.no_grad():
-            self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode)
+            self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode,
+                                        key=bundle.bundle_id if self.exact_site_removal else None)
 
 
 class NeuralReconIntegrator(_FragmentRunner, Integrator):
@@ -133,11 +144,14 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     model_over = node.get("model") or {}
     if not isinstance(model_over, Mapping):
         raise ConfigError(f"method.model: expected a mapping of network settings, got {model_over!r}")
+    exact = node.get("exact_site_removal", False)
+    if not isinstance(exact, bool):
+        raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
     model = load_model(weights, model_over)
     return MethodParts(
         new_reconstruction=lambda: NeuralReconScene(model),
-        integrator=NeuralReconIntegrator(model),
-        deintegrator=NeuralReconDeintegrator(model),
+        integrator=NeuralReconIntegrator(model, exact),
+        deintegrator=NeuralReconDeintegrator(model, exact),
         info={"integration": "non-linear (features)", "weights": str(weights) if weights else "untrained",
-              "model": model.cfg.to_dict()},
+              "model": model.cfg.to_dict(), "exact_site_removal": exact},
     )

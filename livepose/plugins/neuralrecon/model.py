@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Hashable, Mapping, Optional
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from livepose.core.errors import ConfigError
-from livepose.core.nn.sparse import SparseTensor, unique_coords
+from livepose.core.nn.sparse import CoordIndex, SparseTensor, decode, encode, unique_coords
 from livepose.plugins.neuralrecon.backbone import MnasMulti, normalise_image
 from livepose.plugins.neuralrecon.geometry import back_project, place_fragment_volume
 from livepose.plugins.neuralrecon.sparse_net import SPVCNN, ConvGRU
@@ -118,19 +118,40 @@ class SceneState:
         hidden_feats: per level, (M_i, C_i) float32 GRU hidden states.
         tsdf_coords: (M, 3) int64 finest world voxel indices (sample point ``ijk * voxel_size``).
         tsdf_values: (M,) float32 TSDF normalised by the truncation, |t| < 1.
+        site_counts: per level, (M_i,) int32: how many recorded integrations produced each
+            site (site bookkeeping, see :meth:`NeuralRecon.process_fragment`'s ``key``).
+        bundle_sites: key -> one entry per recorded integration of that key, each a list
+            of per-level (K_i,) int64 packed coordinates (``core.nn.sparse.encode``) of the
+            sites that integration produced.
+        tracked: True while every integration so far was recorded (had a key); only
+            then is a site with count 0 known to come from no integrated bundle.
     """
 
     hidden_coords: list = field(default_factory=list)
     hidden_feats: list = field(default_factory=list)
     tsdf_coords: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, dtype=torch.long))
     tsdf_values: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    site_counts: list = field(default_factory=list)
+    bundle_sites: dict = field(default_factory=dict)
+    tracked: bool = True
+
+    def __post_init__(self) -> None:
+        self.check_counts()
+
+    def check_counts(self) -> None:
+        """Sites set without bookkeeping (old saved states, edited states) make the state untracked."""
+        if len(self.site_counts) != len(self.hidden_coords) or any(
+                n.shape[0] != c.shape[0] for n, c in zip(self.site_counts, self.hidden_coords)):
+            self.tracked = self.tracked and all(c.shape[0] == 0 for c in self.hidden_coords)
+            self.site_counts = [torch.zeros(c.shape[0], dtype=torch.int32) for c in self.hidden_coords]
 
     @classmethod
     def empty(cls, channels: list[int]) -> "SceneState":
         return cls([torch.zeros(0, 3, dtype=torch.long) for _ in channels], [torch.zeros(0, c) for c in channels])
 
     def memory_bytes(self) -> int:
-        ts = self.hidden_coords + self.hidden_feats + [self.tsdf_coords, self.tsdf_values]
+        ts = self.hidden_coords + self.hidden_feats + self.site_counts + [self.tsdf_coords, self.tsdf_values]
+        ts += [k for entries in self.bundle_sites.values() for record in entries for k in record]
         return int(sum(t.numel() * t.element_size() for t in ts))
 
 
@@ -141,6 +162,7 @@ class FragmentResult:
     origin: np.ndarray
     levels: list = field(default_factory=list)  # per level dict(coords, tsdf, occ, loss parts)
     loss: Optional[torch.Tensor] = None
+    deleted_sites: list = field(default_factory=list)  # per level, sites a keyed de-integration deleted
 
 
 def log_transform(x: torch.Tensor) -> torch.Tensor:
@@ -242,7 +264,8 @@ class NeuralRecon(nn.Module):
     # ------------------------------------------------------------------ the fragment pass
 
     def process_fragment(self, state: SceneState, images: torch.Tensor, intrinsics: np.ndarray, poses: np.ndarray,
-                         mode: str = "integrate", gt: Optional[GTFunction] = None) -> FragmentResult:
+                         mode: str = "integrate", gt: Optional[GTFunction] = None,
+                         key: Optional[Hashable] = None) -> FragmentResult:
         """Integrate (G+) or de-integrate (G-) one bundle into ``state`` in place.
 
         Args:
@@ -254,6 +277,16 @@ class NeuralRecon(nn.Module):
             mode: ``"integrate"`` or ``"deintegrate"``.
             gt: training only: ``gt(level, world_points (N, 3)) -> tsdf (N,)`` the live
                 ground truth after this step; the result then carries the loss.
+            key: site bookkeeping (e.g. the bundle id). ``integrate`` with a key records the
+                sites this pass produced at every level (the dense coarse grid of its FBV,
+                then the children of its occupied voxels) and counts them per site. A
+                ``deintegrate`` with a recorded key releases that record after G-; a site
+                no recorded integration produced any more is then deleted from the
+                hidden state and the TSDF map. That part of the removal is exact: a
+                site of the global state exists only because some pass produced it, so
+                without the stale bundle it would not exist. G- still rewrites every
+                site the stale bundle shares with others. No key: no record, and no
+                deletion.
         """
         if mode not in ("integrate", "deintegrate"):
             raise ValueError(f"mode must be 'integrate' or 'deintegrate', got {mode!r}")
@@ -263,6 +296,13 @@ class NeuralRecon(nn.Module):
         poses = np.asarray(poses, dtype=np.float64)
         origin = self.place(intrinsics, poses)
         result = FragmentResult(origin=origin)
+        state.check_counts()
+        record_new: Optional[list] = None
+        if mode == "integrate":
+            if key is None:
+                state.tracked = False
+            else:
+                record_new = []
         feats2d = self.backbone2d(normalise_image(images))  # finest first
         world_to_cam = torch.from_numpy(np.linalg.inv(poses)[:, :3, :]).float()
         k_full = torch.from_numpy(np.asarray(intrinsics)).float()
@@ -299,12 +339,19 @@ class NeuralRecon(nn.Module):
             inside = ((rel >= 0) & (rel < n_i)).all(1)
             sites, inv = unique_coords(torch.cat([g_c[inside], level_coords]), return_inverse=True)
             n_g = int(inside.sum())
+            g_n = state.site_counts[i]
+            counts = torch.zeros(sites.shape[0], dtype=torch.int32)
+            counts[inv[:n_g]] = g_n[inside]
+            if record_new is not None:
+                counts.index_add_(0, inv[n_g:], torch.ones(level_coords.shape[0], dtype=torch.int32))
+                record_new.append(encode(level_coords))
             h = x.new_zeros(sites.shape[0], x.shape[1])
             h[inv[:n_g]] = g_f[inside].to(h.dtype)
             xu = x.new_zeros(sites.shape[0], x.shape[1]).index_copy(0, inv[n_g:], x)
             h_new = grus[i](SparseTensor(sites, h), xu)
             state.hidden_coords[i] = torch.cat([g_c[~inside], sites])
             state.hidden_feats[i] = torch.cat([g_f[~inside], h_new.detach().float()])
+            state.site_counts[i] = torch.cat([g_n[~inside], counts])
             tsdf = net.tsdf_preds[i](h_new)[:, 0]
             occ = net.occ_preds[i](h_new)[:, 0]
             entry = {"coords": sites, "tsdf": tsdf, "occ": occ, "n_sites": int(sites.shape[0])}
@@ -330,8 +377,44 @@ class NeuralRecon(nn.Module):
                 prev_local = sites[keep] * interval - origin_t
                 prev_feat = torch.cat([h_new[keep], tsdf[keep, None], occ[keep, None]], 1)
         self._substitute_tsdf(state, origin_t, final_coords, final_tsdf)
+        if record_new is not None:
+            state.bundle_sites.setdefault(key, []).append(record_new)
+        elif mode == "deintegrate" and key is not None:
+            result.deleted_sites = self._release(state, key, origin_t)
         result.loss = total
         return result
+
+    def _release(self, state: SceneState, key: Hashable, origin: torch.Tensor) -> list[int]:
+        """Drop ``key``'s latest record; delete the sites inside its FBV that no recorded
+        integration produced (hidden state and TSDF map). Returns the deletions per level."""
+        entries = state.bundle_sites.get(key)
+        if not entries:
+            return []
+        record = entries.pop()
+        if not entries:
+            del state.bundle_sites[key]
+        deleted = []
+        for i in range(len(state.hidden_coords)):
+            counts = state.site_counts[i]
+            if i < len(record) and record[i].numel():
+                rows = CoordIndex(state.hidden_coords[i]).query(decode(record[i]))
+                counts.index_add_(0, rows[rows >= 0], torch.full((int((rows >= 0).sum()),), -1, dtype=torch.int32))
+            if not state.tracked:
+                deleted.append(0)
+                continue
+            interval = 2 ** (N_LEVELS - 1 - i)
+            rel = state.hidden_coords[i] - torch.div(origin, interval, rounding_mode="floor")
+            inside = ((rel >= 0) & (rel < self.cfg.n_vox // interval)).all(1)
+            gone = inside & (counts <= 0)
+            deleted.append(int(gone.sum()))
+            if deleted[-1]:
+                state.hidden_coords[i] = state.hidden_coords[i][~gone]
+                state.hidden_feats[i] = state.hidden_feats[i][~gone]
+                state.site_counts[i] = counts[~gone]
+        if state.tracked and deleted and deleted[-1]:
+            alive = CoordIndex(state.hidden_coords[-1]).query(state.tsdf_coords) >= 0
+            state.tsdf_coords, state.tsdf_values = state.tsdf_coords[alive], state.tsdf_values[alive]
+        return deleted
 
     def _substitute_tsdf(self, state: SceneState, origin: torch.Tensor, coords: torch.Tensor, tsdf: torch.Tensor) -> None:
         """Direct substitution of the TSDF map inside the FBV (the original's ``fuse_to_global``)."""

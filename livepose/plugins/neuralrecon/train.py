@@ -160,10 +160,13 @@ class _Scene:
 
 
 def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float,
-                n_context: int = 0) -> tuple[torch.Tensor, dict]:
+                n_context: int = 0, exact_site_removal: bool = False) -> tuple[torch.Tensor, dict]:
     """Run the calls from an empty scene; return the mean step loss and per-kind figures.
 
     The first ``n_context`` calls only build the scene (no loss), the others are supervised.
+    ``exact_site_removal``: key every call by its frames, as the method does at inference
+    with ``method.exact_site_removal=true``, so a de-integration deletes the sites no
+    remaining bundle produced before G+ sees the state.
     """
     state = model.new_state()
     integrated: dict[int, np.ndarray] = {}
@@ -189,11 +192,12 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
 
         images = torch.from_numpy(np.stack([f.image for f in frames]))
         ks = np.stack([f.intrinsics for f in frames])
+        key = frozenset(call.frames) if exact_site_removal else None
         if n < n_context:  # builds the scene the supervised steps start from; no loss, no graph
             with torch.no_grad():
-                model.process_fragment(state, images, ks, call.poses, mode=call.op)
+                model.process_fragment(state, images, ks, call.poses, mode=call.op, key=key)
             continue
-        res = model.process_fragment(state, images, ks, call.poses, mode=call.op, gt=gt)
+        res = model.process_fragment(state, images, ks, call.poses, mode=call.op, gt=gt, key=key)
         if res.loss is not None:
             losses.append(res.loss)
             figures[kind].append(float(res.loss.detach()))
@@ -216,7 +220,7 @@ def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mappin
     return _Scene(SceneCache(dataset, size), trace, chain_calls)
 
 
-def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene]) -> dict:
+def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene], exact_site_removal: bool = False) -> dict:
     """Mean step loss per kind (new / deint / reint) on fixed held-out episodes (2 per scene)."""
     rng = np.random.default_rng(0)
     figs: dict[str, list] = {}
@@ -225,7 +229,7 @@ def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene]) -> dict:
         if not picks:
             picks = [[scene.trace[i] for i in scene.integrations[:2]]]
         for calls in picks:
-            _, f = run_episode(model, scene, calls, model.cfg.max_depth)
+            _, f = run_episode(model, scene, calls, model.cfg.max_depth, exact_site_removal=exact_site_removal)
             for key, v in f.items():
                 figs.setdefault("val_" + key, []).append(v)
     return {k: float(np.mean(v)) for k, v in figs.items()}
@@ -257,13 +261,14 @@ def recalibrate_batchnorm(model: NeuralRecon, scenes: list[_Scene], n_fragments:
     return used
 
 
-def finalize(model: NeuralRecon, final_path: str | Path, scenes: list[_Scene], val_scenes: list[_Scene]) -> dict:
+def finalize(model: NeuralRecon, final_path: str | Path, scenes: list[_Scene], val_scenes: list[_Scene],
+             exact_site_removal: bool = False) -> dict:
     """Load ``final.pt`` into ``model``, recalibrate BatchNorm, validate, write ``final.pt`` back."""
     blob = torch.load(final_path, map_location="cpu", weights_only=True)
     model.load_state_dict(blob["state_dict"])
     n = recalibrate_batchnorm(model, scenes)
     with torch.no_grad():
-        metrics = validate_episodes(model, val_scenes) if val_scenes else {}
+        metrics = validate_episodes(model, val_scenes, exact_site_removal) if val_scenes else {}
     blob["state_dict"] = model.state_dict()
     blob["meta"]["bn_recalibration_fragments"] = n
     blob["meta"]["metrics_before_recalibration"] = blob["meta"].get("metrics", {})
@@ -298,6 +303,9 @@ def train(cfg: Any) -> dict:
     chain_calls = tcfg.get("chain_calls", 0)
     if isinstance(chain_calls, bool) or not isinstance(chain_calls, int) or chain_calls < 0:
         raise ConfigError(f"method.train.chain_calls: expected an integer >= 0, got {chain_calls!r}")
+    exact = method.get("exact_site_removal", False)
+    if not isinstance(exact, bool):
+        raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
     torch.set_num_threads(int(get(cfg, "optim.threads", 1) or 1))
     t0 = time.monotonic()
     scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.max_frames"), chain_calls)
@@ -326,18 +334,19 @@ def train(cfg: Any) -> dict:
 
     def loss_fn(m: NeuralRecon, batch):
         s, calls, n_context = batch
-        return run_episode(m, scenes[s], calls, model_cfg.max_depth, n_context)
+        return run_episode(m, scenes[s], calls, model_cfg.max_depth, n_context, exact)
 
     def validate(m: NeuralRecon) -> dict:
-        return validate_episodes(m, val_scenes)
+        return validate_episodes(m, val_scenes, exact)
 
     out_dir = get(cfg, "out_dir") or "outputs/train/neuralrecon"
     counts = {"train_scenes": len(scenes), "update_episodes": sum(len(s.updates) for s in scenes),
               "integrations": sum(len(s.integrations) for s in scenes)}
-    meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon"}
+    meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon",
+            "exact_site_removal": exact}
     result = fit(model, make_batches, loss_fn, dict(to_plain(get(cfg, "optim")) or {}, seed=int(get(cfg, "seed", 0))),
                  out_dir, validate=validate if val_scenes else None, meta=meta, resume=bool(get(cfg, "resume", True)))
-    metrics = finalize(model, result.weights, scenes, val_scenes)
+    metrics = finalize(model, result.weights, scenes, val_scenes, exact)
     export = get(cfg, "export")
     if export:
         export_weights(result.weights, export)
