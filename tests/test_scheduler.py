@@ -208,16 +208,21 @@ def _random_walk(seed, n=40):
 def test_deintegrate_equals_integrating_every_bundle_once_and_from_scratch(threshold):
     poses, updates = _random_walk(seed=1)
     results = {}
-    for strategy in ("deintegrate", "from_scratch", "reintegrate", "no_updates"):
+    for strategy in ("deintegrate", "from_scratch", "reintegrate", "no_updates", "perfect_deintegrate"):
         s = _session(strategy, bundle_size=3, update_threshold_m=threshold)
         events = _feed(s, poses, updates)
         results[strategy] = (s, [[(e.kind, e.bundle_id) for e in evs] for evs in events])
     de, scratch = results["deintegrate"][0], results["from_scratch"][0]
     assert de.counts["update"] > 3
     # the filter's decisions do not depend on the strategy
-    assert results["deintegrate"][1] == results["from_scratch"][1] == results["reintegrate"][1]
+    assert results["deintegrate"][1] == results["from_scratch"][1] == results["reintegrate"][1] \
+        == results["perfect_deintegrate"][1]
     # deintegrate: each bundle sits once in the state, at the poses its record says
     assert de.reconstruction.counts == _integrated_by_record(de)
+    # an exact de-integrator reaches the rebuild with the same pose state, at every threshold
+    perfect = results["perfect_deintegrate"][0]
+    assert perfect.reconstruction.counts == de.reconstruction.counts
+    assert all(len(r.contributions) == 1 for r in perfect.bundles.values())
     assert all(len(r.contributions) <= 1 for r in de.bundles.values())
     if threshold < 1e-6:
         # every pose change is applied: both equal every bundle once at its current poses
@@ -227,6 +232,9 @@ def test_deintegrate_equals_integrating_every_bundle_once_and_from_scratch(thres
         )
         assert de.reconstruction.counts == want
         assert scratch.reconstruction.counts == want
+    else:
+        # from_scratch also moved the bundles whose change stayed under the threshold
+        assert scratch.reconstruction.counts != de.reconstruction.counts
     assert results["reintegrate"][0].reconstruction.counts != de.reconstruction.counts
 
 

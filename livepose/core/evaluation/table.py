@@ -27,7 +27,8 @@ COLUMNS: tuple[tuple[str, str, Optional[str]], ...] = (
 
 #: display names of the bundled strategies, in the table's row order
 STRATEGY_LABELS = OrderedDict(
-    [("no_updates", "No updates"), ("reintegrate", "Re-integration"), ("deintegrate", "De-integration"), ("from_scratch", "From scratch")]
+    [("no_updates", "No updates"), ("reintegrate", "Re-integration"), ("deintegrate", "De-integration"), ("from_scratch", "From scratch"),
+     ("perfect_deintegrate", "Perfect de-integration")]
 )
 
 AVERAGED_KEYS = (*METRIC_KEYS, "latency_new_ms", "latency_update_ms")

@@ -24,7 +24,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Union
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -387,13 +387,21 @@ class OnlineSession:
                     break
         record.contributions = [c for c in record.contributions if c]
 
-    def _rebuild(self) -> None:
-        """A fresh reconstruction with every bundle once, at its current poses."""
+    def _rebuild(self, moved: Optional[Sequence[Bundle]] = None) -> None:
+        """A fresh reconstruction with every bundle once: at its current poses (``moved`` None),
+        or the ``moved`` bundles as given and the others at the poses they are integrated with."""
+        given = {b.bundle_id: b for b in moved} if moved is not None else None
         with self._timer:
             self.reconstruction = self.parts.new_reconstruction()
         for record in self._bundles.values():
+            if given is None:
+                bundle = self._bundle(record.bundle_id, self._current_views(record))
+            elif record.bundle_id in given:
+                bundle = given[record.bundle_id]
+            else:
+                bundle = self._bundle(record.bundle_id, record.integrated_poses())
             record.contributions = []
-            self._integrate(self._bundle(record.bundle_id, self._current_views(record)))
+            self._integrate(bundle)
 
     # ------------------------------------------------------------------ checkpoint / resume
 
@@ -510,5 +518,5 @@ class _Context:
     def deintegrate(self, bundle: Bundle) -> None:
         self._session._deintegrate(bundle)
 
-    def rebuild(self) -> None:
-        self._session._rebuild()
+    def rebuild(self, moved: Optional[Sequence[Bundle]] = None) -> None:
+        self._session._rebuild(moved)

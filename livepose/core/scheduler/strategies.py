@@ -27,6 +27,7 @@ __all__ = [
     "Reintegrate",
     "Deintegrate",
     "FromScratch",
+    "PerfectDeintegrate",
     "strategy_specs",
     "make_strategy",
 ]
@@ -62,8 +63,13 @@ class StrategyContext(Protocol):
     def deintegrate(self, bundle: Bundle) -> None:
         """F- from the session's reconstruction (an empty bundle is a no-op)."""
 
-    def rebuild(self) -> None:
-        """Replace the reconstruction by a new one holding every bundle once, at its current poses."""
+    def rebuild(self, moved: Optional[Sequence[Bundle]] = None) -> None:
+        """Replace the reconstruction by a new one holding every bundle once.
+
+        ``moved`` None: every bundle at its current poses. Otherwise the bundles in
+        ``moved`` with those views and poses, every other bundle at the poses it is
+        integrated with now.
+        """
 
 
 class Strategy(abc.ABC):
@@ -151,11 +157,33 @@ class FromScratch(Strategy):
             ctx.rebuild()
 
 
+class PerfectDeintegrate(Strategy):
+    """What an exact de-integrator would give with the same updates: a rebuild in which the
+    updated bundles sit at their new poses and every other bundle stays at the poses it
+    was integrated with.
+
+    Why: ``from_scratch`` also moves every bundle whose poses changed below the filter's
+    threshold, so its gap to ``deintegrate`` mixes the filter with the de-integrator's
+    error. This rebuild has ``deintegrate``'s pose state exactly (for a linear method the
+    two give the same volume), so its gap to ``deintegrate`` is the de-integrator's error
+    alone. As slow as ``from_scratch``.
+    """
+
+    name = "perfect_deintegrate"
+    batched = True
+
+    def apply_updates(self, ctx: StrategyContext, updates: Sequence[PlannedUpdate]) -> None:
+        if updates:
+            ctx.rebuild([u.current for u in updates])
+
+
 _BUILTIN: dict[str, tuple[type[Strategy], str]] = {
     "no_updates": (NoUpdates, "integrate new bundles only; pose updates are ignored (lower bound)"),
     "reintegrate": (Reintegrate, "integrate updated bundles again without removing the stale contribution"),
     "deintegrate": (Deintegrate, "de-integrate the stale bundle, re-integrate it at its new poses (the paper)"),
     "from_scratch": (FromScratch, "rebuild everything at current poses on every update (upper bound, slow)"),
+    "perfect_deintegrate": (PerfectDeintegrate, "rebuild with deintegrate's poses: updated bundles at new poses, "
+                                                "the rest as integrated (exact de-integration, slow)"),
 }
 
 
@@ -167,7 +195,7 @@ def _factory(cls: type[Strategy]):
 
 
 def strategy_specs() -> list[StrategySpec]:
-    """The four strategies livepose ships, for the core plugin's ``register_strategies``."""
+    """The five strategies livepose ships, for the core plugin's ``register_strategies``."""
     return [StrategySpec(name=name, description=text, factory=_factory(cls)) for name, (cls, text) in _BUILTIN.items()]
 
 
