@@ -134,16 +134,21 @@ def test_config_errors_name_the_field():
         NeuralReconConfig.from_mapping({"nvox": 8})
 
 
-def test_fragment_pass_replaces_state_inside_the_volume_only():
-    torch.manual_seed(0)
+def _dense_model(seed: int) -> NeuralRecon:
+    """Untrained, with the heads biased so every level refines everywhere and every TSDF is near."""
+    torch.manual_seed(seed)
     model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
-    # bias the occupancy heads so that every level refines
     with torch.no_grad():
         for head in model.neucon_net.occ_preds:
             head.bias.fill_(5.0)
         for head in model.neucon_net.tsdf_preds:
             head.weight.zero_()
             head.bias.fill_(0.3)
+    return model
+
+
+def test_fragment_pass_replaces_state_inside_the_volume_only():
+    model = _dense_model(0)
     scene = NeuralReconScene(model)
     far = torch.tensor([[1000, 1000, 1000]])
     scene.state.hidden_coords[0] = far.clone()
@@ -175,7 +180,7 @@ def test_deintegration_runs_g_minus_and_shares_the_scene_state():
     with torch.no_grad():
         for head in model.neucon_net.occ_preds:
             head.bias.fill_(5.0)  # every level refines, so every level's GRU runs
-    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL})
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": False})
     parts.integrator.model = parts.deintegrator.model = model
     assert parts.info["integration"] == "non-linear (features)"
     scene = NeuralReconScene(model)
@@ -253,19 +258,6 @@ def _site_sets(state) -> list[set]:
     return [set(map(tuple, c.tolist())) for c in state.hidden_coords]
 
 
-def _dense_model(seed: int) -> NeuralRecon:
-    """Untrained, with the heads biased so every level refines everywhere and every TSDF is near."""
-    torch.manual_seed(seed)
-    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
-    with torch.no_grad():
-        for head in model.neucon_net.occ_preds:
-            head.bias.fill_(5.0)
-        for head in model.neucon_net.tsdf_preds:
-            head.weight.zero_()
-            head.bias.fill_(0.3)
-    return model
-
-
 def test_exact_site_removal_leaves_the_sites_of_the_remaining_bundles():
     model = _dense_model(3)
     parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})
@@ -302,7 +294,11 @@ def test_exact_site_removal_leaves_the_sites_of_the_remaining_bundles():
 
 def test_without_site_removal_the_removed_bundle_keeps_its_sites():
     model = _dense_model(3)
-    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL})
+    from livepose.core.config import compose
+
+    assert compose("run", ["method=neuralrecon"]).method.exact_site_removal is True  # the default
+    assert build({"name": "neuralrecon", "untrained": True, "model": SMALL}).info["exact_site_removal"] is True
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": False})
     assert parts.info["exact_site_removal"] is False
     parts.integrator.model = parts.deintegrator.model = model
     frames = [Frame(i, img, K64) for i, img in enumerate(_images(8))]
