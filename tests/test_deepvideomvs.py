@@ -418,6 +418,9 @@ def test_depth_filter_drops_disagreeing_pixels_and_stays_exact(tmp_path):
     raw_last = store.recent[-1][0]
     kept = store.depths[3].depth
     assert np.all((kept == 0) | (kept == raw_last)) and (kept > 0).sum() <= (raw_last > 0).sum()
+    stats = parts.stats()  # metrics.json's method_stats
+    assert stats["depth_filtered_maps"] == 2 and stats["depth_predictions"] == store.predictions >= 3
+    assert stats["depth_filtered_fraction_mean"] == pytest.approx(float(np.mean(store.filtered_fraction)))
     # what is stored is what is fused and de-fused: removal stays exact
     parts.deintegrator.deintegrate(rec, b0)
     assert rec.volume.voxels()[0].shape[0] == 0

@@ -273,12 +273,14 @@ def test_exact_site_removal_leaves_the_sites_of_the_remaining_bundles():
     scene = NeuralReconScene(model)
     parts.integrator.integrate(scene, a)
     parts.integrator.integrate(scene, b)
-    assert all(len(ab) > len(x) for ab, x in zip(_site_sets(scene.state), _site_sets(only_a.state)))
+    sites_ab = _site_sets(scene.state)
+    assert all(len(ab) > len(x) for ab, x in zip(sites_ab, _site_sets(only_a.state)))
     # counts: sites of A's volume only count 1, shared ones 2
     assert {int(c) for c in scene.state.site_counts[0].unique()} == {1, 2}
     parts.deintegrator.deintegrate(scene, b)
     # the site set is exactly A's, at every level; G- rewrote the shared sites' features
     assert _site_sets(scene.state) == _site_sets(only_a.state)
+    assert parts.stats() == {"sites_deleted_per_level": [len(ab) - len(x) for ab, x in zip(sites_ab, _site_sets(only_a.state))]}
     assert set(map(tuple, scene.state.tsdf_coords.tolist())) == set(map(tuple, only_a.state.tsdf_coords.tolist()))
     assert [int(c.max()) for c in scene.state.site_counts] == [1, 1, 1]
     assert list(scene.state.bundle_sites) == [0]

@@ -62,6 +62,7 @@ def test_multirun_of_the_four_strategies(tmp_path, capsys):
     events = {name: _read_events(sweep / name / "events.jsonl") for name in runs}
     for name, m in runs.items():
         assert m["strategy"] == name and m["method"] == "rgbd" and m["n_frames"] == 80
+        assert m["method_stats"] == {}  # rgbd gathers none
         for key in ("acc", "comp", "chamfer", "prec", "recall", "fscore", "n_keyframes", "n_bundles_new", "n_checkpoints", "memory_bytes"):
             assert m[key] is not None, (name, key)
         for e in events[name]:

@@ -184,12 +184,16 @@ class MethodParts:
     ``new_reconstruction()`` makes an empty scene state (the ``from_scratch`` strategy
     calls it on every update); ``integrator`` and ``deintegrator`` are shared by all of
     them. ``deintegrator`` is ``None`` for a method that cannot de-integrate.
+    ``stats``, when given, returns figures the method gathered while running (JSON
+    numbers, e.g. how many depth maps it predicted); ``livepose run`` writes them to
+    metrics.json as ``method_stats``.
     """
 
     new_reconstruction: Callable[[], Reconstruction]
     integrator: Integrator
     deintegrator: Optional[Deintegrator] = None
     info: dict[str, Any] = field(default_factory=dict)
+    stats: Optional[Callable[[], dict[str, Any]]] = None
 
 
 @dataclass(frozen=True)

@@ -346,6 +346,7 @@ def _metrics(cfg, dataset, method_name, parts, strategy_name, session, evaluator
     }
     for k in METRIC_KEYS:
         out[k] = summary.get(k)
+    out["method_stats"] = dict(parts.stats()) if parts.stats is not None else {}
     scored = [r for r in rows if r.get("fscore") is not None]
     for k in METRIC_KEYS:  # the last checkpoint's scores: the end state of the run
         out[f"final_{k}"] = scored[-1][k] if scored else None

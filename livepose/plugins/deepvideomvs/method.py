@@ -81,6 +81,13 @@ class DepthStore:
         self.predict_seconds = 0.0
         self.predictions = 0
 
+    def stats(self) -> dict:
+        """Depth work of the run, for metrics.json's ``method_stats``."""
+        ff = self.filtered_fraction
+        return {"depth_predictions": self.predictions, "depth_predict_s": round(self.predict_seconds, 3),
+                "depth_filtered_fraction_mean": float(np.mean(ff)) if ff else None,
+                "depth_filtered_maps": len(ff)}
+
     def nbytes(self) -> int:
         total = sum(s.nbytes() for s in self.depths.values())
         total += sum(d.nbytes for d, _, _ in self.recent)
@@ -321,4 +328,5 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
               "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
               "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth,
               "depth_filter_rel": filter_rel, "depth_filter_views": filter_views},
+        stats=store.stats,
     )

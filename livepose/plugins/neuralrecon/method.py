@@ -75,6 +75,7 @@ class _FragmentRunner:
     def __init__(self, model: NeuralRecon, exact_site_removal: bool = False) -> None:
         self.model = model
         self.exact_site_removal = exact_site_removal
+        self.deleted_sites: list[int] = []  # per level, summed over the run's de-integrations
 
     def _run(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
         scene = _check_scene(reconstruction)
@@ -83,8 +84,12 @@ class _FragmentRunner:
         images, ks = self.model.prepare_views([f.image for f in bundle.frames], [f.intrinsics for f in bundle.frames])
         self.model.eval()
         with torch.no_grad():
-            self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode,
-                                        key=bundle.bundle_id if self.exact_site_removal else None)
+            result = self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode,
+                                                 key=bundle.bundle_id if self.exact_site_removal else None)
+        for i, n in enumerate(result.deleted_sites):
+            if i == len(self.deleted_sites):
+                self.deleted_sites.append(0)
+            self.deleted_sites[i] += n
 
 
 class NeuralReconIntegrator(_FragmentRunner, Integrator):
@@ -148,10 +153,12 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     if not isinstance(exact, bool):
         raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
     model = load_model(weights, model_over)
+    deintegrator = NeuralReconDeintegrator(model, exact)
     return MethodParts(
         new_reconstruction=lambda: NeuralReconScene(model),
         integrator=NeuralReconIntegrator(model, exact),
-        deintegrator=NeuralReconDeintegrator(model, exact),
+        deintegrator=deintegrator,
+        stats=lambda: {"sites_deleted_per_level": list(deintegrator.deleted_sites)},
         info={"integration": "non-linear (features)", "weights": str(weights) if weights else "untrained",
               "model": model.cfg.to_dict(), "exact_site_removal": exact},
     )
