@@ -80,6 +80,32 @@ def test_aggregate_averages_scenes_not_runs():
     assert (row["n_scenes"], row["n_runs"]) == (2, 3)
 
 
+def test_runs_with_other_method_settings_are_rows_of_their_own():
+    cfg = {"name": "neuralrecon", "weights": "default", "threads": 1, "exact_site_removal": True, "model": {"n_vox": None}}
+    nr = {**BASE, "method": "neuralrecon"}
+    runs = [
+        {**nr, "strategy": "deintegrate", "scene": "a", "fscore": 0.5, "method_config": cfg},
+        {**nr, "strategy": "deintegrate", "scene": "a", "fscore": 0.3, "method_config": {**cfg, "exact_site_removal": False}},
+        {**nr, "strategy": "from_scratch", "scene": "a", "fscore": 0.6, "method_config": {**cfg, "threads": 2}},
+        {**nr, "strategy": "from_scratch", "scene": "a", "fscore": 0.2,
+         "method_config": {**cfg, "weights": "/x/weights/static.pt", "model": {"n_vox": 16}}},
+        {**BASE, "strategy": "deintegrate", "scene": "a", "fscore": 0.9},  # rgbd, no method_config: no label
+    ]
+    rows = aggregate_rows(runs)
+    got = {(r["method"], r["strategy"], r["variant"]): r["fscore"] for r in rows}
+    # threads do not make a variant; the differing settings label the rows, paths by their file name
+    assert got == {
+        ("neuralrecon", "deintegrate", "exact_site_removal=true, model.n_vox=null, weights=default"): 0.5,
+        ("neuralrecon", "deintegrate", "exact_site_removal=false, model.n_vox=null, weights=default"): 0.3,
+        ("neuralrecon", "from_scratch", "exact_site_removal=true, model.n_vox=null, weights=default"): 0.6,
+        ("neuralrecon", "from_scratch", "exact_site_removal=true, model.n_vox=16, weights=static.pt"): 0.2,
+        ("rgbd", "deintegrate", ""): 0.9,
+    }
+    table = format_table(rows)
+    assert "From scratch [exact_site_removal=true, model.n_vox=16, weights=static.pt]" in table
+    assert "| rgbd | Linear (TSDF) | De-integration |" in table
+
+
 def test_report_on_a_multirun_dir_writes_table_csv_and_plot(tmp_path, capsys):
     multi = tmp_path / "multirun"
     for i, s in enumerate(STRATS):

@@ -343,6 +343,7 @@ def _metrics(cfg, dataset, method_name, parts, strategy_name, session, evaluator
         "scene": getattr(dataset, "scene", ""),
         "posestream": get(cfg, "posestream.name"),
         "align_gravity": _is_aligned(dataset),
+        "method_config": to_plain(get(cfg, "method")),  # tells variants of one method apart in `livepose report`
     }
     for k in METRIC_KEYS:
         out[k] = summary.get(k)

@@ -3,8 +3,10 @@
 Reads every metrics.json under the given run or multirun directories and writes, in
 ``--out`` (default: the first DIR):
 
-- table.md and table.csv: one row per (method, integration, strategy), each metric the
-  mean over scenes (runs of one scene are averaged first), best per method in bold;
+- table.md and table.csv: one row per (method, integration, strategy) and method
+  variant (runs whose method settings differ, e.g. other weights, are rows of their own,
+  labelled with the settings that differ), each metric the mean over scenes (runs of
+  one scene are averaged first), best per method in bold;
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
   strategy, one panel per method and scene, update events (events.jsonl) marked.
 
@@ -21,9 +23,9 @@ from pathlib import Path
 from typing import Sequence
 
 from livepose.core.evaluation.rundir import RunDir, find_runs
-from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table
+from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table, variant_labels
 
-CSV_COLUMNS = ("method", "integration", "strategy", *AVERAGED_KEYS, "n_scenes", "n_runs", "scenes")
+CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "n_scenes", "n_runs", "scenes")
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
@@ -42,6 +44,7 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     import matplotlib.pyplot as plt
 
     panels: "OrderedDict[tuple[str, str, str], list[RunDir]]" = OrderedDict()
+    variants = {id(r): v for r, v in zip(runs, variant_labels([r.metrics for r in runs]))}
     for run in runs:
         m = run.metrics
         panels.setdefault((str(m.get("method")), str(m.get("dataset", "")), str(m.get("scene", ""))), []).append(run)
@@ -59,6 +62,8 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
             ts = [c["t"] for c in ck]
             fs = [c["fscore"] for c in ck]
             label = STRATEGY_LABELS.get(run.metrics["strategy"], run.metrics["strategy"])
+            if variants[id(run)]:
+                label += f" [{variants[id(run)]}]"
             # line styles differ so that strategies with equal scores stay visible
             (line,) = ax.plot(ts, fs, label=label, linewidth=1.4, linestyle=styles[n_run % len(styles)])
             n_lines += 1

@@ -102,6 +102,16 @@ class RunDir:
     @classmethod
     def read(cls, metrics_path: Path) -> "RunDir":
         run = cls(metrics_path.parent, read_metrics(metrics_path))
+        if "method_config" not in run.metrics:  # written before metrics.json held it: hydra's copy
+            hydra_cfg = metrics_path.parent / ".hydra" / "config.yaml"
+            if hydra_cfg.is_file():
+                from omegaconf import OmegaConf
+
+                try:
+                    node = OmegaConf.load(hydra_cfg).get("method")
+                    run.metrics["method_config"] = OmegaConf.to_container(node, resolve=False) if node is not None else None
+                except Exception:  # noqa: BLE001 - an unreadable copy only costs the variant label
+                    pass
         ck = metrics_path.parent / "checkpoints.csv"
         if ck.is_file():
             run.checkpoints = read_checkpoints(ck)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Any, Iterable, Optional, Sequence
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from livepose.core.evaluation.metrics import METRIC_KEYS
 
@@ -55,23 +55,71 @@ def _strategy_order(name: str) -> tuple[int, str]:
     return (keys.index(name) if name in keys else len(keys), name)
 
 
+#: method settings that do not change what a run computes (not a variant of its own)
+IGNORED_METHOD_KEYS = ("threads", "train")
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value).lower() if value is not None else "null"
+    text = str(value)
+    return text.rsplit("/", 1)[-1] if "/" in text else text
+
+
+def variant_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
+    """Per run, the method settings that tell it from the other runs of its method ('' if none).
+
+    Runs of one method whose ``method_config`` (metrics.json) differ, e.g. other weights
+    or ``exact_site_removal=false``, are different rows of the table, labelled with the
+    settings that differ (``IGNORED_METHOD_KEYS`` aside). Runs without a method_config
+    count as one variant of their own.
+    """
+    flat = []
+    for run in runs:
+        cfg = run.get("method_config")
+        f = _flatten({k: v for k, v in cfg.items() if k not in IGNORED_METHOD_KEYS}) if isinstance(cfg, Mapping) else {}
+        flat.append(f)
+    labels = [""] * len(runs)
+    by_method: dict[str, list[int]] = {}
+    for i, run in enumerate(runs):
+        by_method.setdefault(str(run.get("method", "?")), []).append(i)
+    missing = object()
+    for idx in by_method.values():
+        keys = sorted({k for i in idx for k in flat[i]})
+        differ = [k for k in keys if len({repr(flat[i].get(k, missing)) for i in idx}) > 1]
+        for i in idx:
+            labels[i] = ", ".join(f"{k}={_short(flat[i][k])}" for k in differ if k in flat[i])
+    return labels
+
+
 def aggregate_rows(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (method, integration, strategy): the mean over scenes of each metric.
+    """One row per (method, integration, strategy, variant): the mean over scenes of each metric.
 
     Runs of the same (dataset, scene) are averaged first, so a scene run twice does not
-    weigh double. Rows keep the order methods first appear in; strategies follow
-    :data:`STRATEGY_LABELS`. Each row also has ``n_scenes``, ``n_runs`` and ``scenes``.
+    weigh double. Runs of one method with other method settings (:func:`variant_labels`)
+    are rows of their own, never averaged together. Rows keep the order methods first
+    appear in; strategies follow :data:`STRATEGY_LABELS`. Each row also has ``variant``,
+    ``n_scenes``, ``n_runs`` and ``scenes``.
     """
-    groups: "OrderedDict[tuple[str, str, str], OrderedDict[tuple[str, str], list[dict]]]" = OrderedDict()
-    for run in runs:
-        key = (str(run.get("method", "?")), str(run.get("integration", "") or ""), str(run.get("strategy", "?")))
+    groups: "OrderedDict[tuple[str, str, str, str], OrderedDict[tuple[str, str], list[dict]]]" = OrderedDict()
+    for run, variant in zip(runs, variant_labels(runs)):
+        key = (str(run.get("method", "?")), str(run.get("integration", "") or ""), str(run.get("strategy", "?")), variant)
         scene = (str(run.get("dataset", "")), str(run.get("scene", "")))
         groups.setdefault(key, OrderedDict()).setdefault(scene, []).append(run)
     method_order = list(OrderedDict.fromkeys(k[0] for k in groups))
     out = []
-    for key in sorted(groups, key=lambda k: (method_order.index(k[0]), k[1], _strategy_order(k[2]))):
+    for key in sorted(groups, key=lambda k: (method_order.index(k[0]), k[1], _strategy_order(k[2]), k[3])):
         per_scene = groups[key]
-        row: dict[str, Any] = {"method": key[0], "integration": key[1], "strategy": key[2]}
+        row: dict[str, Any] = {"method": key[0], "integration": key[1], "strategy": key[2], "variant": key[3]}
         for k in AVERAGED_KEYS:
             row[k] = _mean(_mean(r.get(k) for r in scene_runs) for scene_runs in per_scene.values())
         row["n_scenes"] = len(per_scene)
@@ -81,11 +129,12 @@ def aggregate_rows(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _cell(key: str, value: Any) -> str:
+def _cell(key: str, value: Any, variant: str = "") -> str:
     v = _number(value)
     if key in ("method", "integration", "strategy"):
         if key == "strategy":
-            return STRATEGY_LABELS.get(str(value), str(value))
+            label = STRATEGY_LABELS.get(str(value), str(value))
+            return f"{label} [{variant}]" if variant else label
         return "" if value is None else str(value)
     if v is None:
         return "–"
@@ -98,7 +147,7 @@ def table_records(rows: Sequence[dict[str, Any]]) -> list[list[str]]:
     """The table as strings (header first), without markdown or bold (for table.csv)."""
     out = [[h for h, _, _ in COLUMNS]]
     for r in rows:
-        out.append([_cell(k, r.get(k)) for _, k, _ in COLUMNS])
+        out.append([_cell(k, r.get(k), str(r.get("variant") or "")) for _, k, _ in COLUMNS])
     return out
 
 
@@ -113,7 +162,8 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     of each method only, as the paper's merged cells are.
     """
     method_order = list(OrderedDict.fromkeys(str(r.get("method", "?")) for r in rows))
-    ordered = sorted(rows, key=lambda r: (method_order.index(str(r.get("method", "?"))), _strategy_order(str(r.get("strategy", "")))))
+    ordered = sorted(rows, key=lambda r: (method_order.index(str(r.get("method", "?"))), _strategy_order(str(r.get("strategy", ""))),
+                                          str(r.get("variant") or "")))
     best: dict[tuple[str, str], float] = {}
     for method in method_order:
         group = [r for r in ordered if str(r.get("method", "?")) == method]
@@ -132,7 +182,7 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
         method = str(r.get("method", "?"))
         cells = []
         for _, key, better in COLUMNS:
-            text = _cell(key, r.get(key))
+            text = _cell(key, r.get(key), str(r.get("variant") or ""))
             if key in ("method", "integration") and method == previous:
                 text = ""
             b = best.get((method, key))
