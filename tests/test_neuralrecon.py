@@ -298,8 +298,8 @@ def test_without_site_removal_the_removed_bundle_keeps_its_sites():
     model = _dense_model(3)
     from livepose.core.config import compose
 
-    assert compose("run", ["method=neuralrecon"]).method.exact_site_removal is True  # the default
-    assert build({"name": "neuralrecon", "untrained": True, "model": SMALL}).info["exact_site_removal"] is True
+    assert compose("run", ["method=neuralrecon"]).method.exact_site_removal is False  # the default: G- alone
+    assert build({"name": "neuralrecon", "untrained": True, "model": SMALL}).info["exact_site_removal"] is False
     parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": False})
     assert parts.info["exact_site_removal"] is False
     parts.integrator.model = parts.deintegrator.model = model

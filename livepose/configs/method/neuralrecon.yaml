@@ -4,9 +4,9 @@ name: neuralrecon
 weights: default      # a livepose weights file (final.pt of livepose train); default = the shipped small CPU model
 untrained: false      # true: random weights (tests only)
 threads: null         # torch threads at inference; null = leave as is
-exact_site_removal: true   # record the sites each bundle's pass produced; a de-integration then deletes the sites
-                           # no remaining bundle produced (exact), and G- rewrites the shared ones (docs/neuralrecon.md);
-                           # false: G- alone, the paper's de-integration. Training episodes follow the same setting.
+exact_site_removal: false  # true: record the sites each bundle's pass produced; a de-integration then deletes the
+                           # sites no remaining bundle produced (exact) and G- rewrites the shared ones; false: G- alone
+                           # (the paper). Measured in docs/neuralrecon.md; training episodes follow the same setting.
 model:               # inference overrides of the network config stored with the weights (null = as trained);
                      # other NeuralReconConfig fields can be added with +method.model.<field>=...
   z_placement: null  # floor (z up, floor at z = 0: ScanNet, synthetic) | centre (unknown gravity, e.g. hololens)

@@ -149,7 +149,7 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     model_over = node.get("model") or {}
     if not isinstance(model_over, Mapping):
         raise ConfigError(f"method.model: expected a mapping of network settings, got {model_over!r}")
-    exact = node.get("exact_site_removal", True)
+    exact = node.get("exact_site_removal", False)
     if not isinstance(exact, bool):
         raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
     model = load_model(weights, model_over)

@@ -303,7 +303,7 @@ def train(cfg: Any) -> dict:
     chain_calls = tcfg.get("chain_calls", 0)
     if isinstance(chain_calls, bool) or not isinstance(chain_calls, int) or chain_calls < 0:
         raise ConfigError(f"method.train.chain_calls: expected an integer >= 0, got {chain_calls!r}")
-    exact = method.get("exact_site_removal", True)
+    exact = method.get("exact_site_removal", False)
     if not isinstance(exact, bool):
         raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
     torch.set_num_threads(int(get(cfg, "optim.threads", 1) or 1))
