@@ -219,6 +219,13 @@ class NeuConNet(nn.Module):
 GTFunction = Callable[[int, np.ndarray], np.ndarray]
 
 
+def _inside_volume(coords: torch.Tensor, origin: torch.Tensor, interval: int, n: int) -> torch.Tensor:
+    """(M, 3) level coordinates -> (M,) bool: inside the FBV of ``n`` voxels per side at that
+    level, whose corner is ``origin`` (finest voxel units)."""
+    rel = coords - torch.div(origin, interval, rounding_mode="floor")
+    return ((rel >= 0) & (rel < n)).all(1)
+
+
 class NeuralRecon(nn.Module):
     """The whole network; the module tree mirrors the original (``backbone2d``, ``neucon_net``)."""
 
@@ -335,8 +342,7 @@ class NeuralRecon(nn.Module):
             x = net.sp_convs[i](SparseTensor(level_coords, x_in))
             # ---- GRU over the union of the global state inside the FBV and the new sites
             g_c, g_f = state.hidden_coords[i], state.hidden_feats[i]
-            rel = g_c - torch.div(origin_t, interval, rounding_mode="floor")
-            inside = ((rel >= 0) & (rel < n_i)).all(1)
+            inside = _inside_volume(g_c, origin_t, interval, n_i)
             sites, inv = unique_coords(torch.cat([g_c[inside], level_coords]), return_inverse=True)
             n_g = int(inside.sum())
             g_n = state.site_counts[i]
@@ -398,13 +404,12 @@ class NeuralRecon(nn.Module):
             counts = state.site_counts[i]
             if i < len(record) and record[i].numel():
                 rows = CoordIndex(state.hidden_coords[i]).query(decode(record[i]))
-                counts.index_add_(0, rows[rows >= 0], torch.full((int((rows >= 0).sum()),), -1, dtype=torch.int32))
+                counts[rows[rows >= 0]] -= 1  # a record holds each site once
             if not state.tracked:
                 deleted.append(0)
                 continue
             interval = 2 ** (N_LEVELS - 1 - i)
-            rel = state.hidden_coords[i] - torch.div(origin, interval, rounding_mode="floor")
-            inside = ((rel >= 0) & (rel < self.cfg.n_vox // interval)).all(1)
+            inside = _inside_volume(state.hidden_coords[i], origin, interval, self.cfg.n_vox // interval)
             gone = inside & (counts <= 0)
             deleted.append(int(gone.sum()))
             if deleted[-1]:
@@ -418,8 +423,7 @@ class NeuralRecon(nn.Module):
 
     def _substitute_tsdf(self, state: SceneState, origin: torch.Tensor, coords: torch.Tensor, tsdf: torch.Tensor) -> None:
         """Direct substitution of the TSDF map inside the FBV (the original's ``fuse_to_global``)."""
-        rel = state.tsdf_coords - origin
-        inside = ((rel >= 0) & (rel < self.cfg.n_vox)).all(1)
+        inside = _inside_volume(state.tsdf_coords, origin, 1, self.cfg.n_vox)
         near = tsdf.abs() < 1
         state.tsdf_coords = torch.cat([state.tsdf_coords[~inside], coords[near]])
         state.tsdf_values = torch.cat([state.tsdf_values[~inside], tsdf[near].float()])
