@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from livepose.core.nn.sparse import (
+    KernelMap,
     SparseConv3d,
     SparseTensor,
     dense_reference,
@@ -45,6 +46,28 @@ def test_down_and_transposed_up_match_dense():
     z = up(y, target=x)
     assert torch.equal(z.coords, x.coords)
     torch.testing.assert_close(z.feats, dense_reference(up, y, target=x))
+
+
+@pytest.mark.parametrize("path", ["pairs", "im2col", "im2col_chunked"])
+def test_both_kernel_map_paths_match_dense(path, monkeypatch):
+    """The pair list (sparse neighbourhoods) and the im2col gather (dense ones), chunked or
+    not, compute the same conv, forward and backward."""
+    monkeypatch.setattr(KernelMap, "SPARSE_BELOW", 2.0 if path == "pairs" else -1.0)
+    if path == "im2col_chunked":
+        monkeypatch.setattr(KernelMap, "IM2COL_VALUES", 5 * 27 * 7)  # 7 rows per chunk
+    torch.manual_seed(3)
+    dense_block = torch.stack(torch.meshgrid(*[torch.arange(5)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    coords = unique_coords(torch.cat([dense_block, torch.randint(-8, 8, (60, 3))]))
+    x = SparseTensor(coords, torch.randn(coords.shape[0], 5, dtype=torch.float64, requires_grad=True))
+    conv = SparseConv3d(5, 4, kernel_size=3, bias=True).double()
+    out = conv(x)
+    torch.testing.assert_close(out.feats, dense_reference(conv, x))
+    grad_sparse = torch.autograd.grad(out.feats.square().sum(), [x.feats, conv.weight])
+    grad_dense = torch.autograd.grad(dense_reference(conv, x).square().sum(), [x.feats, conv.weight])
+    for a, b in zip(grad_sparse, grad_dense):
+        torch.testing.assert_close(a, b)
+    down = SparseConv3d(5, 3, kernel_size=2, stride=2).double()
+    torch.testing.assert_close(down(x).feats, dense_reference(down, x))
 
 
 def test_gradients_flow_to_weights_and_features():

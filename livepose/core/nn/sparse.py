@@ -36,6 +36,7 @@ import torch.nn.functional as F
 __all__ = [
     "SparseTensor",
     "CoordIndex",
+    "KernelMap",
     "SparseConv3d",
     "SparseBatchNorm",
     "SparseReLU",
@@ -130,22 +131,59 @@ def _offsets(k: int, centred: bool) -> torch.Tensor:
     return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.long)
 
 
-def _neighbour_table(index: CoordIndex, out_coords: torch.Tensor, offsets: torch.Tensor, scale: int) -> torch.Tensor:
-    """(N_out, K) row of the input site at ``out + offset * scale``, ``index.n`` when absent."""
+class KernelMap:
+    """Which input site each output site reads through each kernel offset.
+
+    Held two ways, built once per coordinate set and shared by every layer on it:
+    ``table`` (N_out, K), the row of the input site at ``out + offset * scale`` or
+    ``n_in`` when absent; and the list of present (output row, input row) pairs sorted by
+    offset. :meth:`conv` uses the pairs when few are present (a surface: ~30 % of a
+    3x3x3 neighbourhood), so that the cost follows the pairs and not N_out x K, and the
+    table when most are (the coarse grid, solid occupied blocks), as one im2col gather
+    and matmul, which beat a gather per offset by ~1.5x on the CPU.
+    """
+
+    SPARSE_BELOW = 0.6  # share of present pairs below which the pair list is used
+    IM2COL_VALUES = 1 << 22  # most gathered values per im2col chunk (16 MB of float32)
+
+    def __init__(self, table: torch.Tensor, n_in: int) -> None:
+        self.table, self.n_in = table, n_in
+        valid = table < n_in
+        self.per_offset = valid.sum(0).tolist()
+        self.density = sum(self.per_offset) / max(1, table.numel())
+        self._pairs: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+
+    def pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P,) output rows and (P,) input rows of the present pairs, offset by offset."""
+        if self._pairs is None:
+            k, rows = torch.nonzero((self.table < self.n_in).t(), as_tuple=True)
+            self._pairs = (rows, self.table[rows, k])
+        return self._pairs
+
+    def conv(self, feats: torch.Tensor, weight_kio: torch.Tensor) -> torch.Tensor:
+        """sum_k feats[table[:, k]] @ W[k]; feats (N_in, Cin), W (K, Cin, Cout) -> (N_out, Cout)."""
+        n_out, cout = self.table.shape[0], weight_kio.shape[2]
+        if self.density < self.SPARSE_BELOW:
+            rows, cols = self.pairs()
+            if rows.numel() == 0:
+                return feats.new_zeros(n_out, cout)
+            gathered = torch.split(feats[cols], self.per_offset)
+            products = [g @ weight_kio[k] for k, g in enumerate(gathered) if g.shape[0]]
+            return feats.new_zeros(n_out, cout).index_add(0, rows, torch.cat(products))
+        # im2col: one (rows, K * Cin) gather and one matmul, in row chunks of bounded size
+        padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], 0)
+        k, cin = weight_kio.shape[:2]
+        flat = weight_kio.reshape(k * cin, cout)
+        step = max(1, self.IM2COL_VALUES // (k * cin))
+        chunks = [padded[t].reshape(t.shape[0], k * cin) @ flat for t in torch.split(self.table, step)]
+        return chunks[0] if len(chunks) == 1 else torch.cat(chunks) if chunks else feats.new_zeros(0, cout)
+
+
+def _kernel_map(index: CoordIndex, out_coords: torch.Tensor, offsets: torch.Tensor, scale: int) -> KernelMap:
+    """The :class:`KernelMap` of ``out_coords`` reading ``index``'s sites at ``out + offset * scale``."""
     q = out_coords[:, None, :] + offsets[None, :, :] * scale
     rows = index.query(q.reshape(-1, 3)).reshape(out_coords.shape[0], offsets.shape[0])
-    return torch.where(rows < 0, torch.full_like(rows, index.n), rows)
-
-
-def _gather_conv(feats: torch.Tensor, table: torch.Tensor, weight_kio: torch.Tensor) -> torch.Tensor:
-    """sum_k feats[table[:, k]] @ W[k]; feats (N_in, Cin), table (N_out, K), W (K, Cin, Cout)."""
-    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], 0)
-    out = feats.new_zeros(table.shape[0], weight_kio.shape[2])
-    for k in range(table.shape[1]):
-        col = table[:, k]
-        if bool((col < feats.shape[0]).any()):
-            out = out + padded[col] @ weight_kio[k]
-    return out
+    return KernelMap(torch.where(rows < 0, torch.full_like(rows, index.n), rows), index.n)
 
 
 class SparseConv3d(nn.Module):
@@ -197,26 +235,25 @@ class SparseConv3d(nn.Module):
             key = ("up", s)
             if key not in target.cache:
                 # fine site p reads coarse site p - offset*s_fine, the inverse of the down map
-                target.cache[key] = _neighbour_table(x.index(), target.coords, -_offsets(2, False), target.stride)
-            out = _gather_conv(x.feats, target.cache[key], self._kio())
+                target.cache[key] = _kernel_map(x.index(), target.coords, -_offsets(2, False), target.stride)
+            out = target.cache[key].conv(x.feats, self._kio())
             result = target.replace(out)
         elif self.stride == 2:
             key = ("down", s)
             if key not in x.cache:
                 parents = unique_coords(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s))
                 coarse = SparseTensor(parents, x.feats.new_zeros(0), 2 * s)
-                table = _neighbour_table(x.index(), parents, _offsets(2, False), s)
-                x.cache[key] = (coarse, table)
-            coarse, table = x.cache[key]
-            out = _gather_conv(x.feats, table, self._kio())
+                x.cache[key] = (coarse, _kernel_map(x.index(), parents, _offsets(2, False), s))
+            coarse, kmap = x.cache[key]
+            out = kmap.conv(x.feats, self._kio())
             result = coarse.replace(out)
         elif k == 1:
             result = x.replace(x.feats @ self.weight.flatten(1).t())
         else:
             key = ("sub", k, s)
             if key not in x.cache:
-                x.cache[key] = _neighbour_table(x.index(), x.coords, _offsets(k, True), s)
-            result = x.replace(_gather_conv(x.feats, x.cache[key], self._kio()))
+                x.cache[key] = _kernel_map(x.index(), x.coords, _offsets(k, True), s)
+            result = x.replace(x.cache[key].conv(x.feats, self._kio()))
         if self.bias is not None:
             result = result.replace(result.feats + self.bias)
         return result
