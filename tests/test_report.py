@@ -172,3 +172,16 @@ def test_report_errors_name_the_file(tmp_path, capsys):
     assert cli(["report", str(run2)]) == 1
     err = capsys.readouterr().err
     assert "events.jsonl" in err and "line 2" in err
+
+
+def test_old_run_variant_comes_from_hydras_copy_and_an_unreadable_copy_is_named(tmp_path):
+    from livepose.core.evaluation.rundir import RunDir
+
+    run = _write_run(tmp_path / "old", "deintegrate")  # metrics.json without method_config
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "config.yaml").write_text("method:\n  name: neuralrecon\n  exact_site_removal: true\n")
+    assert RunDir.read(run / "metrics.json").metrics["method_config"] == {"name": "neuralrecon", "exact_site_removal": True}
+    (run / ".hydra" / "config.yaml").write_text("method: [unclosed\n")
+    with pytest.warns(UserWarning, match=r"\.hydra.config\.yaml: cannot read the run's method settings"):
+        got = RunDir.read(run / "metrics.json")
+    assert "method_config" not in got.metrics and got.metrics["fscore"] == STRATS["deintegrate"][5]

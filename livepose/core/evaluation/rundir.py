@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -110,8 +111,10 @@ class RunDir:
                 try:
                     node = OmegaConf.load(hydra_cfg).get("method")
                     run.metrics["method_config"] = OmegaConf.to_container(node, resolve=False) if node is not None else None
-                except Exception:  # noqa: BLE001 - an unreadable copy only costs the variant label
-                    pass
+                except Exception as exc:  # noqa: BLE001 - the run stays readable; only its variant label is lost
+                    warnings.warn(f"{hydra_cfg}: cannot read the run's method settings ({type(exc).__name__}: {exc}); "
+                                  "`livepose report` cannot tell this run from other variants of its method",
+                                  stacklevel=2)
         ck = metrics_path.parent / "checkpoints.csv"
         if ck.is_file():
             run.checkpoints = read_checkpoints(ck)
