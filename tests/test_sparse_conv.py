@@ -48,13 +48,15 @@ def test_down_and_transposed_up_match_dense():
     torch.testing.assert_close(z.feats, dense_reference(up, y, target=x))
 
 
-@pytest.mark.parametrize("path", ["pairs", "im2col", "im2col_chunked"])
+@pytest.mark.parametrize("path", ["pairs", "pairs_chunked", "im2col", "im2col_chunked"])
 def test_both_kernel_map_paths_match_dense(path, monkeypatch):
-    """The pair list (sparse neighbourhoods) and the im2col gather (dense ones), chunked or
-    not, compute the same conv, forward and backward."""
-    monkeypatch.setattr(KernelMap, "SPARSE_BELOW", 2.0 if path == "pairs" else -1.0)
+    """The pair list (sparse neighbourhoods) and the im2col gather (dense ones), each in
+    one chunk or in several, compute the same conv, forward and backward."""
+    monkeypatch.setattr(KernelMap, "SPARSE_BELOW", 2.0 if path.startswith("pairs") else -1.0)
     if path == "im2col_chunked":
         monkeypatch.setattr(KernelMap, "IM2COL_VALUES", 5 * 27 * 7)  # 7 rows per chunk
+    if path == "pairs_chunked":
+        monkeypatch.setattr(KernelMap, "IM2COL_VALUES", 5 * 150)  # ~150 pairs: one or a few offsets per chunk
     torch.manual_seed(3)
     dense_block = torch.stack(torch.meshgrid(*[torch.arange(5)] * 3, indexing="ij"), -1).reshape(-1, 3)
     coords = unique_coords(torch.cat([dense_block, torch.randint(-8, 8, (60, 3))]))

@@ -144,7 +144,7 @@ class KernelMap:
     """
 
     SPARSE_BELOW = 0.6  # share of present pairs below which the pair list is used
-    IM2COL_VALUES = 1 << 22  # most gathered values per im2col chunk (16 MB of float32)
+    IM2COL_VALUES = 1 << 22  # most gathered values per chunk, either path (16 MB of float32)
 
     def __init__(self, table: torch.Tensor, n_in: int) -> None:
         self.table, self.n_in = table, n_in
@@ -165,11 +165,23 @@ class KernelMap:
         n_out, cout = self.table.shape[0], weight_kio.shape[2]
         if self.density < self.SPARSE_BELOW:
             rows, cols = self.pairs()
-            if rows.numel() == 0:
-                return feats.new_zeros(n_out, cout)
-            gathered = torch.split(feats[cols], self.per_offset)
-            products = [g @ weight_kio[k] for k, g in enumerate(gathered) if g.shape[0]]
-            return feats.new_zeros(n_out, cout).index_add(0, rows, torch.cat(products))
+            out = feats.new_zeros(n_out, cout)
+            budget = max(1, self.IM2COL_VALUES // max(1, feats.shape[1]))  # gathered rows per chunk
+            starts = [0]
+            for n in self.per_offset:
+                starts.append(starts[-1] + n)
+            first = 0
+            while first < len(self.per_offset):  # whole offsets per chunk, as many as the budget holds
+                last = first + 1
+                while last < len(self.per_offset) and starts[last + 1] - starts[first] <= budget:
+                    last += 1
+                lo, hi = starts[first], starts[last]
+                if hi > lo:
+                    parts = torch.split(feats[cols[lo:hi]], self.per_offset[first:last])
+                    products = [g @ weight_kio[first + i] for i, g in enumerate(parts) if g.shape[0]]
+                    out = out.index_add(0, rows[lo:hi], torch.cat(products))
+                first = last
+            return out
         # im2col: one (rows, K * Cin) gather and one matmul, in row chunks of bounded size
         padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], 0)
         k, cin = weight_kio.shape[:2]
