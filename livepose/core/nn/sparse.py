@@ -150,6 +150,7 @@ class KernelMap:
         self.table, self.n_in = table, n_in
         valid = table < n_in
         self.per_offset = valid.sum(0).tolist()
+        self.starts = [0, *itertools.accumulate(self.per_offset)]  # each offset's first pair
         self.density = sum(self.per_offset) / max(1, table.numel())
         self._pairs: Optional[tuple[torch.Tensor, torch.Tensor]] = None
 
@@ -167,9 +168,7 @@ class KernelMap:
             rows, cols = self.pairs()
             out = feats.new_zeros(n_out, cout)
             budget = max(1, self.IM2COL_VALUES // max(1, feats.shape[1]))  # gathered rows per chunk
-            starts = [0]
-            for n in self.per_offset:
-                starts.append(starts[-1] + n)
+            starts = self.starts
             first = 0
             while first < len(self.per_offset):  # whole offsets per chunk, as many as the budget holds
                 last = first + 1
@@ -188,7 +187,7 @@ class KernelMap:
         flat = weight_kio.reshape(k * cin, cout)
         step = max(1, self.IM2COL_VALUES // (k * cin))
         chunks = [padded[t].reshape(t.shape[0], k * cin) @ flat for t in torch.split(self.table, step)]
-        return chunks[0] if len(chunks) == 1 else torch.cat(chunks) if chunks else feats.new_zeros(0, cout)
+        return chunks[0] if len(chunks) == 1 else torch.cat(chunks)  # split always gives one chunk at least
 
 
 def _kernel_map(index: CoordIndex, out_coords: torch.Tensor, offsets: torch.Tensor, scale: int) -> KernelMap:
