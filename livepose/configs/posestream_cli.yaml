@@ -2,5 +2,5 @@
 # dataset, written in the LivePose format (any posestream= works: simulated, static, livepose).
 defaults:
   - _self_
-  - dataset: synthetic          # dataset=hololens | dvmvs dataset.root=DIR | scannet | tum | sevenscenes
-  - posestream: simulated       # posestream.preset=scannet_like | mild | severe, posestream.seed=N
+  - dataset: synthetic          # dataset=hololens | dvmvs dataset.root=DIR | scannet | tum | sevenscenes | strayscanner | record3d | colmap
+  - posestream: simulated       # posestream.preset=scannet_like | mild | severe, posestream.seed=N; static; trajectory posestream.file=F

@@ -2,8 +2,8 @@
 # Every group below is overridable on the command line; `-m` sweeps comma lists.
 defaults:
   - _self_
-  - dataset: synthetic          # dataset=dvmvs dataset.root=../shared/data/hololens-000 | scannet | tum | sevenscenes
-  - posestream: simulated       # posestream=static | livepose posestream.file=PATH
+  - dataset: synthetic          # dataset=dvmvs dataset.root=../shared/data/hololens-000 | scannet | tum | sevenscenes | strayscanner | record3d | colmap
+  - posestream: simulated       # posestream=static | livepose posestream.file=PATH | trajectory posestream.file=PATH
   - method: rgbd                # method=deepvideomvs | atlas | neuralrecon | <a plugin's method>
   - strategy: deintegrate       # strategy=no_updates | reintegrate | from_scratch
   - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...

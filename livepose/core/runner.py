@@ -70,6 +70,8 @@ def _align_gravity(mode: Any, method_spec: Any, dataset: Any, stream: Any) -> tu
     if mode not in (True, False, "auto"):
         raise ConfigError(f"align_gravity: expected true, false or auto, got {mode!r}")
     if mode is False or (mode == "auto" and not method_spec.z_up):
+        if mode is False and method_spec.z_up:
+            _warn_if_not_z_up(method_spec, dataset, stream)
         return dataset, stream
     gt = dataset.gt_poses
     if np.isfinite(gt).all(axis=(1, 2)).sum() >= 3:
@@ -84,6 +86,22 @@ def _align_gravity(mode: Any, method_spec: Any, dataset: Any, stream: Any) -> tu
     aligned = PoseStream(stream.issued, stream.frame, transform_poses(T, stream.poses),
                          dict(stream.meta, align_gravity=T.tolist()))
     return GravityAligned(dataset, T), aligned
+
+
+def _warn_if_not_z_up(method_spec: Any, dataset: Any, stream: Any) -> None:
+    """align_gravity=false with a z-up method: say so when the scene's up is not +z."""
+    from livepose.core.datasets.aligned import estimate_up
+    from livepose.core.errors import LiveposeError
+
+    gt = dataset.gt_poses
+    try:
+        up = estimate_up(gt if np.isfinite(gt).all(axis=(1, 2)).sum() >= 3 else stream.poses, dataset.describe())
+    except LiveposeError:
+        return
+    angle = math.degrees(math.acos(float(np.clip(up[2], -1.0, 1.0))))
+    if angle > AUTO_ALIGN_DEGREES:
+        log.warning("method=%s expects a z-up world, but the scene's up is %s (%.0f deg off +z) and align_gravity=false; "
+                    "align_gravity=auto (or true) rotates the scene", method_spec.name, np.round(up, 3).tolist(), angle)
 
 
 def _is_aligned(dataset: Any) -> bool:
@@ -160,7 +178,9 @@ def run_online(cfg: Any, out_dir: str | os.PathLike, on_step: Optional[Callable[
     for group in ("dataset", "posestream", "method", "strategy"):
         if not get(cfg, f"{group}.name"):
             raise ConfigError(f"{group}.name is missing: pick one with {group}=<name>")
-    dataset = plugins.get_dataset(str(get(cfg, "dataset.name"))).open(get(cfg, "dataset"))
+    from livepose.core.datasets import open_dataset
+
+    dataset = open_dataset(get(cfg, "dataset"))  # dataset.poses override and the pose-convention checks
     method_name = str(get(cfg, "method.name"))
     method_spec = plugins.get_method(method_name)
     if method_spec.needs_depth and not dataset.has_depth:

@@ -6,3 +6,7 @@ scene: hololens-000
 height: null
 width: null
 depth_scale: 1000.0
+poses:               # re-read poses.txt in another convention (null = camera-to-world, OpenCV axes, metres); docs/data.md
+  convention: null   # c2w | w2c
+  axes: null         # opencv | opengl
+  scale: null        # multiply translations (e.g. 0.001 for millimetres)

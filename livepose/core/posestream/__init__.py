@@ -34,12 +34,19 @@ def _make_simulated(cfg: Any, dataset: Any) -> PoseStream:
     return make_simulated(cfg, dataset)
 
 
+def _make_trajectory(cfg: Any, dataset: Any) -> PoseStream:
+    from livepose.core.posestream.trajectory import make_trajectory
+
+    return make_trajectory(cfg, dataset)
+
+
 def posestream_specs() -> list:
     from livepose.core.specs import PoseStreamSpec
 
     return [
         PoseStreamSpec("static", "ground-truth poses, each issued at its own frame, never updated", _make_static),
         PoseStreamSpec("livepose", "a LivePose pose-stream file: issued frame, frame, 3x4 camera-to-world per line", _make_livepose),
+        PoseStreamSpec("trajectory", "a trajectory file (TUM: t tx ty tz qx qy qz qw, or KITTI 3x4 rows), one pose per frame, no updates", _make_trajectory),
         PoseStreamSpec("simulated", "SLAM simulator: drift, local refinement, loop closures, lost tracking, final optimisation", _make_simulated),
     ]
 

@@ -49,6 +49,8 @@ class SyntheticDataset(PreloadedDataset):
     """
 
     name = "synthetic"
+    #: poses are exact by construction: no convention check (it would render frames at open)
+    check_pose_conventions = False
 
     def __init__(self, scene: int = 0, seed: int = 0, height: int = 240, width: int = 320, n_frames: int = 400,
                  fps: float = 30.0, loops: float = 1.25, hfov_deg: float = 65.0):
