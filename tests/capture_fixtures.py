@@ -70,9 +70,9 @@ def write_strayscanner(root: Path, images: Sequence[np.ndarray], depths: Sequenc
     encode_mp4(root / "rgb.mp4", images, fps=fps)
     for i, d in enumerate(depths):
         small = downsample_nearest(np.asarray(d, dtype=np.float64), depth_factor)
-        Image.fromarray(np.round(small * 1000.0).astype(np.uint16)).save(root / "depth" / f"{i:06d}.png")
+        Image.fromarray(np.round(small * 1000.0).astype(np.uint16)).save(root / "depth" / f"{i:06d}.png", compress_level=1)
         conf = (np.where(small > 0, 2, 0) if confidence is None else confidence[i]).astype(np.uint8)
-        Image.fromarray(conf).save(root / "confidence" / f"{i:06d}.png")
+        Image.fromarray(conf).save(root / "confidence" / f"{i:06d}.png", compress_level=1)
     (root / "camera_matrix.csv").write_text("\n".join(", ".join(f"{v:.10g}" for v in row) for row in K) + "\n")
     q_AC = np.diag([1.0, -1.0, -1.0])  # the app's 180 deg about x
     head = "timestamp, frame, x, y, z, qx, qy, qz, qw" + (", fx, fy, cx, cy" if per_frame_intrinsics else "")
@@ -198,3 +198,25 @@ def dataset_arrays(ds, n: Optional[int] = None) -> tuple[list[np.ndarray], list[
     n = len(ds) if n is None else min(n, len(ds))
     frames = [ds[i] for i in range(n)]
     return [f.image for f in frames], [f.depth for f in frames], ds.gt_poses[:n], frames[0].intrinsics
+
+
+def write_dvmvs(root: Path, images: Sequence[np.ndarray], depths: Sequence[np.ndarray], poses_txt: np.ndarray, K: np.ndarray) -> Path:
+    """A DeepVideoMVS folder whose poses.txt holds ``poses_txt`` as given (any convention)."""
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "depth").mkdir(exist_ok=True)
+    for i, (img, d) in enumerate(zip(images, depths)):
+        Image.fromarray(img).save(root / "images" / f"{i:05d}.png")
+        Image.fromarray(np.round(np.asarray(d, dtype=np.float64) * 1000).astype(np.uint16)).save(root / "depth" / f"{i:05d}.png")
+    np.savetxt(root / "poses.txt", np.asarray(poses_txt).reshape(-1, 16), fmt="%.17g")
+    np.savetxt(root / "K.txt", K, fmt="%.17g")
+    return root
+
+
+def write_tum_trajectory(path: Path, stamps: Sequence[float], poses: np.ndarray) -> Path:
+    """``timestamp tx ty tz qx qy qz qw`` lines (the poses as given)."""
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for t, P in zip(stamps, np.asarray(poses)):
+        q = quat_xyzw(P[:3, :3])
+        lines.append(f"{t:.6f} " + " ".join(f"{v:.12g}" for v in [*P[:3, 3], *q]))
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -476,7 +476,7 @@ class VideoFrames:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        for k in ("_lock", "_container", "_decoder", "_cache"):
+        for k in ("_lock", "_container", "_decoder", "_cache", "_stream"):
             state.pop(k, None)
         return state
 

@@ -307,22 +307,42 @@ def _centres_stats(P: np.ndarray) -> tuple[float, float, float]:
     return step, rough, float(d1.sum())
 
 
-def _pairs(valid: np.ndarray, n_pairs: int) -> list[tuple[int, int]]:
-    """Up to ``n_pairs`` (i, i + gap) pairs spread over the sequence, both poses valid.
+#: a pair's second frame is the first one turned this far from the first (or the gap cap is reached)
+PAIR_ROTATION_DEG = 8.0
 
-    The gap depends on the sequence length only (never on the poses being judged):
-    a 30 Hz video gets a few frames, a sparse keyframe sequence one or two.
+
+def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
+
+
+def _pairs(P: np.ndarray, valid: np.ndarray, n_pairs: int) -> list[tuple[int, int]]:
+    """Up to ``n_pairs`` frame pairs (i, j) spread over the sequence, both poses valid.
+
+    j is the first frame after i turned at least :data:`PAIR_ROTATION_DEG` from it, at
+    most ``max(2, n // 8)`` frames later: enough baseline for a wrong reading of the poses
+    to show, little enough that the views overlap. The relative rotation angle is the same
+    under every reading scored (inverting a pose or flipping its camera axes conjugates
+    the relative rotation), so the choice favours none of them.
     """
-    idx = np.flatnonzero(valid)
     n = int(valid.size)
-    if idx.size < 2:
-        return []
-    gap = int(np.clip(n // 60, 1, 8))
+    cap = max(2, n // 8)
     out = []
-    for s in np.linspace(0, n - 1 - gap, n_pairs).round().astype(int) if n - 1 - gap >= 0 else []:
-        i, j = int(s), int(s) + gap
-        if valid[i] and valid[j]:
-            out.append((i, j))
+    if n < 2:
+        return out
+    for s in np.linspace(0, max(n - 2, 0), n_pairs).round().astype(int):
+        i = int(s)
+        if not valid[i]:
+            continue
+        j_best = None
+        for j in range(i + 1, min(n, i + cap + 1)):
+            if not valid[j]:
+                continue
+            j_best = j
+            if _rotation_deg(P[i, :3, :3], P[j, :3, :3]) >= PAIR_ROTATION_DEG:
+                break
+        if j_best is not None:
+            out.append((i, j_best))
     return sorted(set(out))
 
 
@@ -401,7 +421,7 @@ def check_poses(poses: np.ndarray, source: str, *,
     rep.path_length = {"as given": length, "world-to-camera": ilength}
 
     if depth_of is not None:
-        rep.pairs = _pairs(valid, n_pairs)
+        rep.pairs = _pairs(P, valid, n_pairs)
         try:
             rep.agreement = _agreement(P, depth_of, rep.pairs) if rep.pairs else {}
         except (LiveposeError, OSError, ValueError) as exc:  # the check must not break a run that could go on
