@@ -155,7 +155,8 @@ def test_path_check_without_depth(long_path):
     # nearly constant, so the inverted path is short for the right reason: no false alarm
     orbit = []
     for a in np.linspace(0, 2 * np.pi, 120):
-        c = np.array([2 * np.cos(a), 2 * np.sin(a), 0.3])
+        r = 2 + 0.3 * np.sin(a)  # the distance varies: the inverted path is short (1.19 m of 12.6) and no rougher
+        c = np.array([r * np.cos(a), r * np.sin(a), 0.3])
         z = -c / np.linalg.norm(c)
         x = np.cross(z, [0, 0, 1.0])
         x /= np.linalg.norm(x)
