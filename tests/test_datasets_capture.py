@@ -65,6 +65,7 @@ def test_strayscanner_reads_poses_depth_and_intrinsics_back(scene, stray_dir):
     # odometry.csv is what the app writes (ARKit transform x q_AC): OpenCV camera-to-world back
     np.testing.assert_allclose(ds.gt_poses, P, atol=1e-6)
     np.testing.assert_allclose(ds.timestamps, np.arange(N) / 30, atol=1e-6)
+    assert ds.fps == pytest.approx(30.0, rel=1e-4)
     # resolution=depth (default): frames at the depth size, the RGB intrinsics scaled to it
     assert ds.image_size == (48, 64)
     f = ds[5]
@@ -122,6 +123,31 @@ def test_strayscanner_video_is_frame_indexed(stray_dir):
 
     clone = pickle.loads(pickle.dumps(ds))  # the decoder is reopened lazily in a copy
     np.testing.assert_array_equal(clone[9].image, seq[9])
+
+
+def test_hevc_with_b_frames_is_indexed_right(tmp_path):
+    """The app records HEVC; with B-frames, decode order is not presentation order."""
+    import av
+
+    from livepose.core.datasets.capture import VideoFrames
+
+    base = np.random.default_rng(0).integers(0, 255, (64, 96, 3)).astype(np.uint8)
+    path = tmp_path / "rgb.mp4"
+    with av.open(str(path), "w") as out:
+        st = out.add_stream("libx265", rate=30)
+        st.width, st.height, st.pix_fmt = 96, 64, "yuv420p"
+        st.options = {"x265-params": "keyint=8:bframes=3:log-level=error"}
+        for i in range(30):
+            for p in st.encode(av.VideoFrame.from_ndarray(np.roll(base, 3 * i, axis=1), format="rgb24")):
+                out.mux(p)
+        for p in st.encode():
+            out.mux(p)
+    with av.open(str(path)) as c:
+        seq = [fr.to_ndarray(format="rgb24") for fr in c.decode(video=0)]
+    video = VideoFrames(path)
+    assert len(video) == 30 and len(video._keys) > 2
+    for i in (17, 3, 29, 0, 21, 22, 20, 9, 9):
+        np.testing.assert_array_equal(video.read(i), seq[i])
 
 
 def test_strayscanner_per_frame_intrinsics_columns(scene, tmp_path):
@@ -310,9 +336,10 @@ def test_record3d_bad_inputs(scene, tmp_path):
         root = write_zip(tmp_path / "m.r3d", {**members, "metadata": json.dumps({**meta, **change}).encode()})
         with pytest.raises(DataFormatError, match=msg):
             _r3d(root)
-    root = write_zip(tmp_path / "j.r3d", {**members, "metadata": b"{not json"})
-    with pytest.raises(DataFormatError, match=r"j\.r3d:metadata: expected the Record3D metadata as JSON"):
-        _r3d(root)
+    for junk in (b"{not json", b"[" * 100_000):
+        root = write_zip(tmp_path / "j.r3d", {**members, "metadata": junk})
+        with pytest.raises(DataFormatError, match=r"j\.r3d:metadata: expected the Record3D metadata as JSON"):
+            _r3d(root)
     (tmp_path / "notzip.r3d").write_bytes(b"PK but not really")
     with pytest.raises(DataFormatError, match=r"notzip\.r3d: expected a zip archive"):
         _r3d(tmp_path / "notzip.r3d")

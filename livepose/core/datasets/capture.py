@@ -404,6 +404,8 @@ class SafeArchive:
             return json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DataFormatError(f"{self.where(name)}: expected {what} as JSON, got {exc}") from None
+        except RecursionError:
+            raise DataFormatError(f"{self.where(name)}: expected {what} as JSON, got nesting too deep to parse") from None
 
 
 # ----------------------------------------------------------------------------- video

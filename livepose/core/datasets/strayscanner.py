@@ -171,6 +171,15 @@ class StrayScannerDataset(PreloadedDataset):
         return self._timestamps.copy()
 
     @property
+    def fps(self) -> float:
+        """Frame rate from the timestamps (median step), else the video's; the simulator's clock."""
+        steps = np.diff(self._timestamps)
+        steps = steps[np.isfinite(steps) & (steps > 0)]
+        if steps.size:
+            return float(1.0 / np.median(steps))
+        return float(self.video.fps or 30.0)
+
+    @property
     def has_depth(self) -> bool:
         return self._depths is not None
 
