@@ -230,10 +230,11 @@ def test_strayscanner_truncated_faststart_mp4_is_named(scene, tmp_path):
             out.mux(p)
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * 0.6)])
-    with pytest.raises(DataFormatError, match=r"rgb\.mp4"):
-        ds = _stray(root)
-        for i in range(len(ds)):  # if every packet header survived, decoding the lost data fails
-            ds[i]
+    with pytest.raises(DataFormatError, match=r"rgb\.mp4: \d+ video frames, but odometry\.csv has 12 rows"):
+        _stray(root)
+    path.write_bytes(data[: int(len(data) * 0.98)])  # every packet header survived, the last frames' data did not
+    with pytest.raises(DataFormatError, match=r"rgb\.mp4: (frame 11 \(timestamp \d+\) could not be decoded|cannot decode frame 11)"):
+        _stray(root)  # found when the dataset is opened (its last frame is decoded), not mid-run
 
 
 def test_strayscanner_config_is_checked(stray_dir):

@@ -110,6 +110,7 @@ class StrayScannerDataset(PreloadedDataset):
                 f"{self.video.path}: {len(self.video)} video frames, but {odo_path.name} has {n} rows "
                 f"(expected one frame per row; a truncated video has fewer)"
             )
+        self.video.read(n - 1)  # a recording cut short breaks at its end: fail now, not mid-run
         self._timestamps = cols["timestamp"]
         q = np.stack([cols[k] for k in ("qx", "qy", "qz", "qw")], axis=1)
         t = np.stack([cols[k] for k in ("x", "y", "z")], axis=1)
