@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,6 @@ from PIL import Image
 from capture_fixtures import (
     dataset_arrays,
     downsample_nearest,
-    encode_mp4,
     record3d_members,
     write_colmap,
     write_folder,

@@ -32,7 +32,6 @@ monocular methods run on it (``eval.enabled=false``: there is no ground truth to
 
 from __future__ import annotations
 
-import math
 import re
 import struct
 from pathlib import Path

@@ -39,7 +39,6 @@ from livepose.core.datasets.capture import (
     fit_nearest,
     fit_rgb,
     lzfse_decode,
-    number,
     output_size,
     poses_from_quat,
     read_image_checked,
