@@ -106,18 +106,31 @@ def test_identical_sets_are_perfect():
 @pytest.mark.parametrize(
     "pred,gt,expected",
     [
-        (np.zeros((0, 3)), np.zeros((0, 3)), dict(acc=0.0, comp=0.0, chamfer=0.0, prec=1.0, recall=1.0, fscore=1.0)),
         (np.zeros((0, 3)), np.ones((4, 3)), dict(acc=EMPTY_DISTANCE_M, comp=EMPTY_DISTANCE_M, chamfer=EMPTY_DISTANCE_M, prec=0.0, recall=0.0, fscore=0.0)),
-        (np.ones((4, 3)), np.zeros((0, 3)), dict(acc=EMPTY_DISTANCE_M, comp=EMPTY_DISTANCE_M, chamfer=EMPTY_DISTANCE_M, prec=0.0, recall=0.0, fscore=0.0)),
         (trimesh.Trimesh(), trimesh.creation.box(), dict(acc=EMPTY_DISTANCE_M, comp=EMPTY_DISTANCE_M, chamfer=EMPTY_DISTANCE_M, prec=0.0, recall=0.0, fscore=0.0)),
     ],
-    ids=["both-empty", "pred-empty", "gt-empty", "empty-trimesh"],
+    ids=["pred-empty", "empty-trimesh"],
 )
 def test_empty_inputs_give_the_documented_values(pred, gt, expected):
     m = mesh_metrics(pred, gt)
     assert set(m) == set(METRIC_KEYS)
     assert all(math.isfinite(v) for v in m.values())
     assert m == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("pred", [np.zeros((0, 3)), np.ones((4, 3))], ids=["both-empty", "gt-empty"])
+def test_an_empty_ground_truth_is_not_scored(pred):
+    """Nothing to score against: every metric None, never the 'perfect' F-score 1 of two empty sets."""
+    m = mesh_metrics(pred, np.zeros((0, 3)), with_counts=True)
+    assert {k: m[k] for k in METRIC_KEYS} == dict.fromkeys(METRIC_KEYS)
+    assert m["n_gt_points"] == 0
+
+
+@pytest.mark.parametrize("kwargs", [dict(threshold=float("nan")), dict(threshold=float("inf")), dict(threshold=0.0),
+                                    dict(downsample=float("nan")), dict(downsample=float("inf")), dict(downsample=-0.01)])
+def test_non_finite_or_negative_options_are_refused(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        mesh_metrics(np.ones((4, 3)), np.ones((4, 3)), **kwargs)
 
 
 def test_disjoint_sets_give_zero_fscore_not_nan():

@@ -37,7 +37,7 @@ def test_unknown_strategy_in_a_sweep_lists_the_installed_ones(capsys):
 
 
 def test_bad_run_settings_are_named(tmp_path):
-    with pytest.raises(ConfigError, match="max_frames: expected null or an integer >= 1, got 0"):
+    with pytest.raises(ConfigError, match="max_frames: expected an integer >= 1 or null, got 0"):
         run_online(compose("run", ["max_frames=0"]), tmp_path)
     with pytest.raises(DataFormatError, match="resume=.*no session checkpoint"):
         run_online(compose("run", ["max_frames=5", f"resume={tmp_path / 'nothing'}"]), tmp_path)
@@ -108,7 +108,7 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
     resumed_events = _read_events(cut / "events.jsonl")
     assert strip(resumed_events) == strip(_read_events(tmp_path / "whole" / "events.jsonl"))
     assert any(e["kind"] == "update" and e["t"] >= 60 for e in resumed_events)  # de-integration after the resume
-    with pytest.raises(ConfigError, match="other settings for \\['strategy'\\]"):
+    with pytest.raises(ConfigError, match="other settings for \\[.strategy.name.\\]"):
         run_online(compose("run", [*TINY, "strategy=reintegrate", f"resume={cut}"]), tmp_path / "other")
 
 

@@ -28,3 +28,7 @@ class DataFormatError(LiveposeError, ValueError):
 
 class ConfigError(LiveposeError, ValueError):
     """A config value is missing or out of range; the message names the field."""
+
+
+class OutputError(LiveposeError):
+    """An output file or folder cannot be written (read-only, full disk, a file in the way); the message names it."""

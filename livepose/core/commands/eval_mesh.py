@@ -2,12 +2,14 @@
 
 Prints one JSON object with acc, comp, chamfer, prec, recall, fscore (metres / fractions).
 Both files are read as their vertices (a mesh or a point cloud: PLY, OBJ, OFF, STL, GLB ...).
+A ground truth without vertices is an error (nothing to score against), never a perfect score.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -48,12 +50,14 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threshold", type=float, default=0.05, help="precision / recall distance in metres (default 0.05)")
     parser.add_argument("--downsample", type=float, default=0.02, help="voxel downsampling in metres, 0 = none (default 0.02)")
     args = parser.parse_args(argv)
-    if args.threshold <= 0:
-        parser.error(f"--threshold: expected a positive distance in metres, got {args.threshold}")
-    if args.downsample < 0:
-        parser.error(f"--downsample: expected >= 0 metres, got {args.downsample}")
+    if not (math.isfinite(args.threshold) and args.threshold > 0):
+        parser.error(f"--threshold: expected a positive finite distance in metres, got {args.threshold}")
+    if not (math.isfinite(args.downsample) and args.downsample >= 0):
+        parser.error(f"--downsample: expected a finite voxel size >= 0 metres (0 = none), got {args.downsample}")
     pred = load_points(args.pred, "PRED")
     gt = load_points(args.gt, "GT")
+    if len(gt) == 0:
+        raise DataFormatError(f"GT file {args.gt}: holds no vertices, so there is nothing to score against (not scored)")
     m = mesh_metrics(pred, gt, threshold=args.threshold, downsample=args.downsample)
     print(json.dumps({k: m[k] for k in METRIC_KEYS}))
     return 0

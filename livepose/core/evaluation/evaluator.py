@@ -8,6 +8,7 @@ timed apart from the reconstruction, so a run can report ``eval_s`` next to ``re
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Any, Optional
@@ -71,8 +72,10 @@ def eval_config(cfg: Any = None) -> EvalConfig:
                 out[name] = int(value)
             else:
                 out[name] = float(value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ConfigError(f"eval.{name}: expected {f.type}, got {value!r}") from None
+        if isinstance(out[name], float) and not math.isfinite(out[name]):
+            raise ConfigError(f"eval.{name}: expected a finite number, got {value!r}")
     c = EvalConfig(**out)
     positive = ("voxel_size", "trunc_voxels", "max_depth", "threshold", "stride")
     for name in positive:
@@ -82,6 +85,10 @@ def eval_config(cfg: Any = None) -> EvalConfig:
         raise ConfigError(f"eval.downsample: expected >= 0 metres (0 = no downsampling), got {c.downsample!r}")
     if not 0 < c.trim_scale <= 1:
         raise ConfigError(f"eval.trim_scale: expected 0 < trim_scale <= 1, got {c.trim_scale!r}")
+    if c.workers == 0 or c.workers < -1:
+        raise ConfigError(f"eval.workers: expected -1 (all cores) or an integer >= 1, got {c.workers!r}")
+    if c.depth_cache_mb < 0:
+        raise ConfigError(f"eval.depth_cache_mb: expected >= 0, got {c.depth_cache_mb!r}")
     return c
 
 
@@ -139,7 +146,9 @@ class OnlineEvaluator:
             eval_ms}`` plus a timing breakdown (gt_ms = gt_fuse_ms + gt_mesh_ms, trim_ms,
             metrics_ms, trim_cull/render/fuse/mesh_ms) and counts (n_views, gt_refused,
             trim_rendered, trim_refused: frames rendered / re-fused this time); also appended to :attr:`rows`.
-            None when ``eval.enabled`` is false.
+            None when ``eval.enabled`` is false. When the live ground truth is empty
+            (no valid pose, no valid depth) the checkpoint is *not scored*: the six metrics
+            are None and ``unscored`` says why (docs/evaluation.md).
         """
         if not self.enabled:
             return None
@@ -151,6 +160,17 @@ class OnlineEvaluator:
         gt = self.live_gt.mesh()
         t_gt = time.perf_counter()
         views = sorted(self.live_gt.integrated)  # selected frames up to t with a valid pose
+        row: dict[str, Any] = {"t": t}
+        timing = {"gt_fuse_ms": gt_update["ms"], "gt_mesh_ms": 1000 * (t_gt - t_upd),
+                  "gt_refused": gt_update["n_new"] + gt_update["n_moved"] + gt_update["n_lost"]}
+        if len(gt.vertices) == 0:  # nothing to score against: not scored (never "perfect")
+            end = time.perf_counter()
+            self.elapsed_s += end - start
+            row.update({k: None for k in METRIC_KEYS})
+            row.update(n_pred_points=None, n_gt_points=0, eval_ms=1000 * (end - start), gt_ms=1000 * (t_gt - start),
+                       trim_ms=0.0, metrics_ms=0.0, n_views=len(views), **timing, unscored=self._unscored_reason(t, views))
+            self.rows.append(row)
+            return row
         scored = pred_mesh
         if self.trimmer is not None:
             scaled = {}
@@ -163,7 +183,7 @@ class OnlineEvaluator:
         m = mesh_metrics(scored, gt, self.cfg.threshold, self.cfg.downsample, workers=self.cfg.workers, with_counts=True)
         end = time.perf_counter()
         self.elapsed_s += end - start
-        row: dict[str, Any] = {"t": t, **{k: m[k] for k in METRIC_KEYS}}
+        row.update({k: m[k] for k in METRIC_KEYS})
         row.update(
             n_pred_points=m["n_pred_points"],
             n_gt_points=m["n_gt_points"],
@@ -172,9 +192,7 @@ class OnlineEvaluator:
             trim_ms=1000 * (t_trim - t_gt),
             metrics_ms=1000 * (end - t_trim),
             n_views=len(views),
-            gt_fuse_ms=gt_update["ms"],
-            gt_mesh_ms=1000 * (t_gt - t_upd),
-            gt_refused=gt_update["n_new"] + gt_update["n_moved"] + gt_update["n_lost"],
+            **timing,
         )
         if self.trimmer is not None:
             tt = self.trimmer.last_timing
@@ -189,13 +207,38 @@ class OnlineEvaluator:
         self.rows.append(row)
         return row
 
+    def _unscored_reason(self, t: int, views: list[int]) -> str:
+        """Why the live ground truth at t is empty, in words a user can act on."""
+        selected = self.frames_at(t)
+        if not views:
+            return (f"no frame of the {len(selected)} the ground truth uses up to t={t} has a valid pose estimate "
+                    "(every pose lost or rejected)")
+        c = self.cfg
+        n_depth = 0
+        for i in views[:16]:
+            depth, _ = self.live_gt.depth_and_intrinsics(i)
+            d = np.asarray(depth)
+            n_depth += int(np.count_nonzero((d > 0) & (d <= c.max_depth) & np.isfinite(d)))
+        if n_depth == 0:
+            return (f"the {len(views)} frame(s) fused into the ground truth have no valid depth within eval.max_depth="
+                    f"{c.max_depth:g} m (all-zero depth, a wrong depth_scale, or eval.max_depth too small)")
+        return (f"the {len(views)} frame(s) fused into the ground truth left no surface (depth within "
+                f"eval.max_depth={c.max_depth:g} m exists; check the intrinsics, the poses and eval.voxel_size={c.voxel_size:g})")
+
+    @property
+    def n_unscored(self) -> int:
+        """Checkpoints so far that were not scored (empty live ground truth)."""
+        return sum(1 for r in self.rows if r.get("unscored"))
+
     def summary(self) -> dict[str, Any]:
-        """Means over checkpoints of acc..fscore (None when there was no checkpoint),
-        plus ``n_checkpoints`` and ``eval_s``."""
+        """Means over the *scored* checkpoints of acc..fscore (None when none was scored),
+        plus ``n_checkpoints``, ``n_unscored_checkpoints`` and ``eval_s``."""
         out: dict[str, Any] = {}
+        scored = [r for r in self.rows if r.get("fscore") is not None]
         for k in METRIC_KEYS:
-            out[k] = float(np.mean([r[k] for r in self.rows])) if self.rows else None
+            out[k] = float(np.mean([r[k] for r in scored])) if scored else None
         out["n_checkpoints"] = len(self.rows)
+        out["n_unscored_checkpoints"] = len(self.rows) - len(scored)
         out["eval_s"] = float(self.elapsed_s)
         return out
 

@@ -9,12 +9,15 @@ Both vertex sets are voxel-downsampled (2 cm by default), then
     recall  = fraction of GT points within ``threshold`` of the prediction
     fscore  = 2 prec recall / (prec + recall)   (0 when prec + recall = 0)
 
-Empty inputs never give NaN (see :data:`EMPTY_DISTANCE_M` and :func:`mesh_metrics`).
+Empty inputs never give NaN, and an empty ground truth never gives a score: with no GT
+point there is nothing to be accurate or complete about, so every metric is None
+(*unscored*), never "perfect" (see :data:`EMPTY_DISTANCE_M` and :func:`mesh_metrics`).
 """
 
 from __future__ import annotations
 
-from typing import Any, Union
+import math
+from typing import Any, Optional, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -113,7 +116,7 @@ def mesh_metrics(
     downsample: float = 0.02,
     workers: int = 1,
     with_counts: bool = False,
-) -> dict[str, float]:
+) -> dict[str, Optional[float]]:
     """Accuracy, completeness, Chamfer, precision, recall, F-score of ``pred`` against ``gt``.
 
     Args:
@@ -126,22 +129,24 @@ def mesh_metrics(
             this runs on are shared).
         with_counts: also return ``n_pred_points`` and ``n_gt_points`` (after downsampling).
 
-    Empty inputs (defined, never NaN):
-        - pred and gt empty: acc = comp = chamfer = 0, prec = recall = fscore = 1
-          (nothing to find and nothing predicted: perfect agreement);
+    Empty inputs (never NaN):
+        - gt empty (pred empty or not): all six metrics are None: there is nothing to
+          score against, so the result is *unscored* (the online evaluator counts such
+          checkpoints apart, docs/evaluation.md);
         - only pred empty: acc = comp = chamfer = :data:`EMPTY_DISTANCE_M`,
-          prec = recall = fscore = 0;
-        - only gt empty: the same as only pred empty.
+          prec = recall = fscore = 0.
         Finite distances are never capped otherwise.
     """
-    if threshold <= 0:
-        raise ValueError(f"threshold: expected a positive distance in metres, got {threshold}")
+    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold: expected a positive finite distance in metres, got {threshold}")
+    if not (isinstance(downsample, (int, float)) and math.isfinite(downsample) and downsample >= 0):
+        raise ValueError(f"downsample: expected a finite voxel size >= 0 metres (0 = none), got {downsample}")
     p = voxel_downsample(as_points(pred, "pred"), downsample)
     g = voxel_downsample(as_points(gt, "gt"), downsample)
     counts = {"n_pred_points": int(len(p)), "n_gt_points": int(len(g))}
-    if len(p) == 0 and len(g) == 0:
-        out = dict(acc=0.0, comp=0.0, chamfer=0.0, prec=1.0, recall=1.0, fscore=1.0)
-    elif len(p) == 0 or len(g) == 0:
+    if len(g) == 0:
+        out: dict[str, Optional[float]] = {k: None for k in METRIC_KEYS}
+    elif len(p) == 0:
         e = float(EMPTY_DISTANCE_M)
         out = dict(acc=e, comp=e, chamfer=e, prec=0.0, recall=0.0, fscore=0.0)
     else:

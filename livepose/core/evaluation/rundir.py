@@ -18,6 +18,8 @@ from livepose.core.errors import DataFormatError
 __all__ = ["RunDir", "find_runs", "read_metrics", "read_checkpoints", "read_events"]
 
 REQUIRED_METRICS_KEYS = ("method", "strategy")
+#: checkpoints.csv columns that hold text, not numbers (unscored: why a checkpoint was not scored)
+TEXT_COLUMNS = ("kinds", "unscored")
 
 
 def read_metrics(path: Path) -> dict[str, Any]:
@@ -46,7 +48,7 @@ def _float(value: str) -> Optional[float]:
 
 
 def read_checkpoints(path: Path) -> list[dict[str, Any]]:
-    """checkpoints.csv rows with t (int), fscore etc. (float or None) and kinds (str)."""
+    """checkpoints.csv rows with t (int), fscore etc. (float or None), kinds and unscored (str)."""
     try:
         with path.open(newline="") as fh:
             reader = csv.DictReader(fh)
@@ -56,7 +58,7 @@ def read_checkpoints(path: Path) -> list[dict[str, Any]]:
             for n, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
                 for k, v in raw.items():
-                    if k in ("kinds",) or k is None:
+                    if k in TEXT_COLUMNS or k is None:
                         row[k or "_extra"] = v
                         continue
                     try:

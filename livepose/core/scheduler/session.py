@@ -28,7 +28,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from livepose.core.errors import ConfigError, DataFormatError
+from livepose.core.errors import ConfigError, DataFormatError, LiveposeError
 from livepose.core.interfaces import Bundle, Frame, MethodParts, Reconstruction, pose_is_valid, stack_poses
 from livepose.core.scheduler.events import Event
 from livepose.core.scheduler.filter import FilterConfig, rotation_angle, centre_distance, view_distance
@@ -406,7 +406,12 @@ class OnlineSession:
     # ------------------------------------------------------------------ checkpoint / resume
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly where this session is (see :meth:`save`)."""
+        """Everything needed to continue exactly where this session is (see :meth:`save`).
+
+        Plain values, numpy arrays and whatever the method's ``Reconstruction.state_dict()``
+        holds (frames are stored as dicts of their fields), so it can be written by
+        :func:`livepose.core.statefile.write_state`.
+        """
         return {
             "format": _FORMAT,
             "strategy": self.strategy.name,
@@ -414,8 +419,8 @@ class OnlineSession:
             "t": self.t,
             "poses": {int(k): v.copy() for k, v in self._poses.items()},
             "last_added": self._last_added,
-            "pending": [f.load() if isinstance(f, LazyFrame) else f for f in self._pending],
-            "frames": dict(self._frames),
+            "pending": [_frame_state(f.load() if isinstance(f, LazyFrame) else f) for f in self._pending],
+            "frames": {int(k): _frame_state(f) for k, f in self._frames.items()},
             "keyframes": list(self._keyframes),
             "keyframe_pose_at_selection": self._keyframe_pose_at_selection,
             "unbundled": list(self._unbundled),
@@ -435,63 +440,61 @@ class OnlineSession:
         }
 
     def load_state_dict(self, state: Mapping[str, Any], source: str = "session state") -> None:
-        """Restore :meth:`state_dict`; the strategy and filter must match this session's."""
+        """Restore :meth:`state_dict`; the strategy and filter must match this session's.
+
+        A malformed state (a missing entry, a value of the wrong kind) is a
+        :class:`DataFormatError` naming ``source``; this session is left unchanged then
+        unless the method's own ``load_state_dict`` failed half-way.
+        """
         if not isinstance(state, Mapping) or state.get("format") != _FORMAT:
             raise DataFormatError(f"{source}: not a livepose session checkpoint (expected format {_FORMAT!r})")
+        missing = [k for k in _STATE_KEYS if k not in state]
+        if missing:
+            raise DataFormatError(f"{source}: the session checkpoint lacks {missing}")
         if state["strategy"] != self.strategy.name:
             raise ConfigError(
                 f"{source}: saved with strategy={state['strategy']}, but this session uses strategy={self.strategy.name}"
             )
         if state["filter"] != self.filter.to_dict():
             raise ConfigError(f"{source}: saved with filter {state['filter']}, but this session uses {self.filter.to_dict()}")
-        self.t = int(state["t"])
-        self._poses = {int(k): np.asarray(v, dtype=np.float64) for k, v in state["poses"].items()}
-        self._last_added = int(state["last_added"])
-        self._pending = list(state["pending"])
-        self._frames = dict(state["frames"])
-        self._keyframes = list(state["keyframes"])
-        self._keyframe_pose_at_selection = state["keyframe_pose_at_selection"]
-        self._unbundled = list(state["unbundled"])
-        self._bundles = {
-            int(b["bundle_id"]): BundleRecord(
-                bundle_id=int(b["bundle_id"]),
-                views=list(b["views"]),
-                contributions=[dict(c) for c in b["contributions"]],
-                reference=dict(b["reference"]),
-                created_t=int(b["created_t"]),
-            )
-            for b in state["bundles"]
-        }
-        self.counts = dict(state["counts"])
-        self._timer.seconds = float(state["method_seconds"])
-        self.reconstruction = self.parts.new_reconstruction()
-        self.reconstruction.load_state_dict(state["reconstruction"])
+        try:
+            restored = _restore(state)
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            raise DataFormatError(f"{source}: malformed session checkpoint ({type(exc).__name__}: {exc})") from None
+        reconstruction = self.parts.new_reconstruction()
+        try:
+            reconstruction.load_state_dict(state["reconstruction"])
+        except LiveposeError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            raise DataFormatError(
+                f"{source}: the method's reconstruction state does not load ({type(exc).__name__}: {exc})"
+            ) from None
+        self._timer.seconds = restored.pop("_method_seconds")
+        for name, value in restored.items():
+            setattr(self, name, value)
+        self.reconstruction = reconstruction
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the session (reconstruction state, poses, keyframes, integrated-pose records) to ``path``.
 
-        Written to a temporary file first, then renamed, so a kill never leaves half a checkpoint.
+        The file is a livepose state file (:mod:`livepose.core.statefile`: safetensors arrays
+        and a JSON structure, never a pickle), written to a temporary file first and then
+        renamed, so a kill never leaves half a checkpoint.
         """
-        import torch
+        from livepose.core.statefile import write_state
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
-        return path
+        return write_state(path, self.state_dict(), kind="session")
 
     def load(self, path: str | os.PathLike) -> "OnlineSession":
-        """Continue from a :meth:`save` file (same method, strategy and filter). Returns self."""
-        import torch
+        """Continue from a :meth:`save` file (same method, strategy and filter). Returns self.
 
-        path = Path(path)
-        if not path.is_file():
-            raise DataFormatError(f"{path}: session checkpoint not found")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # noqa: BLE001 - any unpickling failure is a format error
-            raise DataFormatError(f"{path}: cannot read the session checkpoint: {exc}") from exc
+        Only livepose state files are read; an old pickled checkpoint is refused with a
+        :class:`DataFormatError`, because reading a pickle can run code.
+        """
+        from livepose.core.statefile import read_state
+
+        state = read_state(path, kind="session", what="session checkpoint")
         self.load_state_dict(state, source=str(path))
         return self
 
@@ -499,6 +502,63 @@ class OnlineSession:
     def method_seconds_total(self) -> float:
         """Wall time spent in the method's integrate / de-integrate / rebuild so far."""
         return self._timer.seconds
+
+
+_STATE_KEYS = ("strategy", "filter", "t", "poses", "last_added", "pending", "frames", "keyframes",
+               "keyframe_pose_at_selection", "unbundled", "bundles", "counts", "method_seconds", "reconstruction")
+_FRAME_FIELDS = ("index", "image", "intrinsics", "depth", "gt_pose", "name")
+
+
+def _frame_state(frame: Frame) -> dict[str, Any]:
+    """A stored keyframe as a dict of its fields (what a state file can hold)."""
+    return {name: getattr(frame, name) for name in _FRAME_FIELDS}
+
+
+def _frame_from_state(value: Any) -> Frame:
+    if isinstance(value, Frame):  # an in-memory state_dict of an older livepose
+        return value
+    if not isinstance(value, Mapping) or set(value) != set(_FRAME_FIELDS):
+        raise ValueError(f"a stored frame must have the fields {list(_FRAME_FIELDS)}, got {sorted(value) if isinstance(value, Mapping) else type(value).__name__}")
+    optional = lambda v, dtype: None if v is None else np.asarray(v, dtype=dtype)  # noqa: E731
+    return Frame(index=int(value["index"]), image=np.asarray(value["image"]), intrinsics=np.asarray(value["intrinsics"], np.float64),
+                 depth=optional(value["depth"], None), gt_pose=optional(value["gt_pose"], np.float64), name=str(value["name"]))
+
+
+def _restore(state: Mapping[str, Any]) -> dict[str, Any]:
+    """The session attributes a state dict gives (checked; raises on anything malformed)."""
+    def pose(v: Any) -> np.ndarray:
+        arr = np.asarray(v, dtype=np.float64)
+        if arr.shape != (4, 4):
+            raise ValueError(f"a stored pose must be 4x4, got shape {arr.shape}")
+        return arr
+
+    def pose_map(m: Any) -> dict[int, np.ndarray]:
+        return {int(k): pose(v) for k, v in dict(m).items()}
+
+    selection = state["keyframe_pose_at_selection"]
+    bundles = {}
+    for b in state["bundles"]:
+        record = BundleRecord(
+            bundle_id=int(b["bundle_id"]),
+            views=[int(v) for v in b["views"]],
+            contributions=[pose_map(c) for c in b["contributions"]],
+            reference=pose_map(b["reference"]),
+            created_t=int(b["created_t"]),
+        )
+        bundles[record.bundle_id] = record
+    return {
+        "t": int(state["t"]),
+        "_poses": pose_map(state["poses"]),
+        "_last_added": int(state["last_added"]),
+        "_pending": [_frame_from_state(f) for f in state["pending"]],
+        "_frames": {int(k): _frame_from_state(f) for k, f in dict(state["frames"]).items()},
+        "_keyframes": [int(k) for k in state["keyframes"]],
+        "_keyframe_pose_at_selection": None if selection is None else pose(selection),
+        "_unbundled": [int(k) for k in state["unbundled"]],
+        "_bundles": bundles,
+        "counts": {str(k): int(v) for k, v in dict(state["counts"]).items()},
+        "_method_seconds": float(state["method_seconds"]),
+    }
 
 
 class _Context:

@@ -28,7 +28,7 @@ import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
 
-__all__ = ["FitConfig", "FitResult", "fit", "batchnorm_recalibration", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "CHECKPOINT_NAME", "FINAL_NAME"]
+__all__ = ["FitConfig", "FitResult", "fit", "batchnorm_recalibration", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "load_checkpoint", "save_checkpoint", "CHECKPOINT_NAME", "FINAL_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FINAL_NAME = "final.pt"
@@ -161,17 +161,34 @@ def _set_rng_state(rng: np.random.Generator, state: Mapping[str, Any]) -> None:
 
 
 def _save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file, then rename (final.pt: plain tensors and values, read with weights_only=True)."""
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
 
 
+def save_checkpoint(state: Mapping[str, Any], path: Path) -> Path:
+    """Write a harness checkpoint atomically as a livepose state file (never a pickle).
+
+    ``state``: model and optimizer state dicts, step, rng states (see :func:`fit`).
+    """
+    from livepose.core.statefile import write_state
+
+    return write_state(path, dict(state), kind="training")
+
+
 def load_checkpoint(path: Path) -> dict:
-    """Read a harness checkpoint (model, optimizer, step, rng, history)."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds
-        raise DataFormatError(f"{path}: not a readable training checkpoint ({exc})") from exc
+    """Read a harness checkpoint (model, optimizer, step, rng, history).
+
+    Only livepose state files are read (:mod:`livepose.core.statefile`); a pickled
+    checkpoint of an older livepose is refused with a :class:`DataFormatError`, because
+    reading a pickle can run code.
+    """
+    from livepose.core.statefile import read_state
+
+    ckpt = read_state(path, kind="training", what="training checkpoint")
+    if not isinstance(ckpt, dict):
+        raise DataFormatError(f"{path}: a training checkpoint must hold a dict, got {type(ckpt).__name__}")
     for key in ("model", "optimizer", "step", "rng"):
         if key not in ckpt:
             raise DataFormatError(f"{path}: training checkpoint lacks {key!r}")
@@ -280,15 +297,19 @@ def fit(
     resumed_from = 0
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = resumed_from = int(ckpt["step"])
-        _set_rng_state(rng, ckpt["rng"])
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            step = resumed_from = int(ckpt["step"])
+            _set_rng_state(rng, ckpt["rng"])
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
+            raise DataFormatError(f"{ckpt_path}: the training checkpoint does not fit this model and optimiser "
+                                  f"({type(exc).__name__}: {exc}); train into a new out_dir or set resume=false") from None
     elif history_path.exists():
         history_path.unlink()
 
     def checkpoint() -> None:
-        _save_atomic(
+        save_checkpoint(
             {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "rng": _rng_state(rng)},
             ckpt_path,
         )
