@@ -156,7 +156,7 @@ def test_tum_bad_inputs(tmp_path):
     with pytest.raises(DataFormatError, match=r"groundtruth\.txt:4: expected a finite pose with a unit quaternion"):
         _tum(root)
     root = make_tum(tmp_path / "d")
-    with pytest.raises(Exception, match=r"fx and fy must be positive"):
+    with pytest.raises(Exception, match=r"dataset.fx: expected a finite number > 0, got -1"):
         _tum(root, fx=-1.0)
     (root / "K.txt").write_text("10 0 7.5\n0 10 5.5\n0 0\n")
     with pytest.raises(DataFormatError, match=r"K\.txt: expected 3x3 camera intrinsics as 3x3 = 9 numbers, got 8"):

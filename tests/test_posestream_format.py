@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from livepose.core.bench.posestream import random_rotations
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.posestream import make_posestream, read_posestream, write_posestream
 from livepose.core.posestream.ops import complete_for_dataset, stream_stats, total_update_distance
@@ -17,12 +18,12 @@ def _random_stream(rng, m=500, n=60) -> PoseStream:
     issued = np.sort(rng.integers(0, n, m))
     frame = np.minimum(issued, rng.integers(0, n, m))
     poses = np.tile(np.eye(4), (m, 1, 1))
-    poses[:, :3, :] = rng.standard_normal((m, 3, 4))  # full-precision floats
-    poses[:, :3, :] *= rng.uniform(-1e3, 1e3, (m, 3, 4))
+    poses[:, :3, :3] = random_rotations(rng, m)  # full-precision floats
+    poses[:, :3, 3] = rng.standard_normal((m, 3)) * rng.uniform(-1e3, 1e3, (m, 3))
     poses[3, :3, :] = np.nan
     poses[4, 0, 0] = -np.inf
     poses[5, 1, 3] = -0.0
-    poses[6, 2, 2] = 5e-324  # denormal
+    poses[6, 2, 3] = 5e-324  # denormal
     return PoseStream(issued=issued, frame=frame, poses=poses)
 
 

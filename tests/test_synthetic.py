@@ -97,10 +97,14 @@ def test_gt_mesh_is_the_whole_room(room0):
 
 
 def test_bad_config():
-    with pytest.raises(ConfigError, match="unknown keys"):
+    with pytest.raises(ConfigError, match="unknown key frames; valid keys: fps, height, hfov_deg, loops, n_frames"):
         open_dataset({"name": "synthetic", "frames": 10})
     with pytest.raises(ConfigError, match="n_frames"):
         open_dataset({"name": "synthetic", "n_frames": 1})
+    # zero is a value, not "unset": it is refused, never replaced by the default
+    for key, value in (("fps", 0), ("loops", 0), ("hfov_deg", 0), ("hfov_deg", 180), ("height", 0), ("scene", "abc")):
+        with pytest.raises(ConfigError, match=f"dataset.{key}: expected"):
+            open_dataset({"name": "synthetic", key: value})
 
 
 def test_resolution_scales(room0):

@@ -361,6 +361,15 @@ def _setup(cfg: Any, settings: RunSettings) -> _Setup:
                   inputs, fingerprint(inputs))
 
 
+def _check_nodes(cfg: Any) -> None:
+    """The filter and eval nodes, checked before any data is read (``eval.workers=0``, a misspelt key)."""
+    from livepose.core.evaluation import eval_config
+    from livepose.core.scheduler.filter import FilterConfig
+
+    FilterConfig.from_cfg(get(cfg, "filter"))
+    eval_config(get(cfg, "eval"))
+
+
 def _seed_everything(seed: int) -> None:
     np.random.seed(seed % (2**32))
     import torch
@@ -512,6 +521,7 @@ def run_online(
     _check_device(settings)
     folder = RunFolder(out_dir)
     resume_path = _resume_path(settings.resume) if settings.resume else None  # fail before any data is read
+    _check_nodes(cfg)
     state = folder.precheck(settings, resume_path)
     _seed_everything(settings.seed)
     setup = _setup(cfg, settings)
@@ -519,7 +529,7 @@ def run_online(
         return _skip_or_refuse(folder, setup)
     work = folder.begin(state, settings)
 
-    if get(cfg, "warmup", True) and settings.warmup:
+    if settings.warmup:
         _warm_up(setup.parts, setup.dataset, setup.estimates, setup.n)
     evaluator = _make_evaluator(cfg, setup.dataset)
     events: list[dict[str, Any]] = []
@@ -533,6 +543,7 @@ def run_online(
                      method=setup.method_name, strategy=setup.strategy.name, n_frames=setup.n, start_t=start_t,
                      fingerprint=setup.fingerprint, rows=runlog.rows)
     hooks = [*callbacks, *([StepFunction(on_step)] if on_step is not None else [])]
+    track_changes = any(not isinstance(h, StepFunction) for h in hooks)  # BundleChange poses cost a little per step
     for hook in hooks:
         _call(hook, "on_run_start", ctx)
 
@@ -544,7 +555,7 @@ def run_online(
                     dynamic_ncols=True)
     try:
         for t in progress:
-            step_events = _step(setup, t, ctx)
+            step_events = _step(setup, t, ctx, track_changes)
             runlog.add_events(step_events)
             row = _checkpoint_row(t, step_events, setup.session, evaluator)
             if row is not None:
@@ -587,15 +598,15 @@ def _call(hook: Any, name: str, *args: Any) -> None:
         method(*args)
 
 
-def _step(setup: _Setup, t: int, ctx: RunContext) -> list[Event]:
+def _step(setup: _Setup, t: int, ctx: RunContext, track_changes: bool) -> list[Event]:
     """Feed frame t and the estimates issued at t; step the session; record the poses each event moved."""
     session = setup.session
     issued = dict(setup.estimates.get(t, {}))
-    before = {bid: rec.integrated_poses() for bid, rec in session.bundles.items()}
+    before = {bid: rec.integrated_poses() for bid, rec in session.bundles.items()} if track_changes else {}
     session.add_frame(LazyFrame(t, lambda t=t: setup.dataset[t]), issued.pop(t, None))
     session.update_poses(issued)
     step_events = session.step()
-    ctx.changes = [_change(e, before.get(e.bundle_id), session) for e in step_events]
+    ctx.changes = [_change(e, before.get(e.bundle_id), session) for e in step_events] if track_changes else []
     return step_events
 
 

@@ -19,6 +19,14 @@ import numpy as np
 from livepose.core.errors import ConfigError
 
 
+def random_rotations(rng: np.random.Generator, m: int) -> np.ndarray:
+    """(m, 3, 3) random rotations (QR of Gaussian matrices, signs fixed to det +1)."""
+    q, r = np.linalg.qr(rng.standard_normal((m, 3, 3)))
+    q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    q[np.linalg.det(q) < 0, :, 0] *= -1
+    return q
+
+
 def main(argv: Sequence[str]) -> int:
     from livepose.core.posestream.fileformat import read_posestream, write_posestream
     from livepose.core.posestream.stream import PoseStream
@@ -33,7 +41,8 @@ def main(argv: Sequence[str]) -> int:
     issued = np.sort(rng.integers(0, n, m))
     frame = np.minimum(issued, rng.integers(0, n, m))
     poses = np.tile(np.eye(4), (m, 1, 1))
-    poses[:, :3, :] = rng.standard_normal((m, 3, 4))
+    poses[:, :3, :3] = random_rotations(rng, m)  # full-precision floats; the reader checks they are rotations
+    poses[:, :3, 3] = rng.standard_normal((m, 3))
     poses[rng.integers(0, m, max(1, m // 1000)), :3, :] = np.nan
     stream = PoseStream(issued=issued, frame=frame, poses=poses)
     with tempfile.TemporaryDirectory() as tmp:

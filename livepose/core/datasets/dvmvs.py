@@ -10,6 +10,7 @@ Layout::
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -17,9 +18,9 @@ import numpy as np
 
 from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
+    check_depth_scale,
     check_intrinsics,
     image_size_of,
-    plain_config,
     read_depth_png,
     read_matrix,
     read_pose_lines,
@@ -32,6 +33,7 @@ from livepose.core.datasets.io import (
 )
 from livepose.core.errors import DataFormatError
 from livepose.core.interfaces import Frame
+from livepose.core.validation import node_from_config, setting
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
@@ -50,7 +52,7 @@ class DVMVSDataset(PreloadedDataset):
     def __init__(self, root: Path, size: Optional[tuple[int, int]] = None, depth_scale: float = 1000.0, scene: str = ""):
         self.root = Path(root)
         self.scene = scene or self.root.name
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = check_depth_scale(depth_scale)
         images_dir = require_dir(self.root / "images", "images/ with one RGB image per frame")
         self._images = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_EXTS)
         if not self._images:
@@ -79,13 +81,10 @@ class DVMVSDataset(PreloadedDataset):
 
     def frame(self, index: int) -> Frame:
         path = self._images[index]
-        image = read_rgb(path)
-        if image.shape[:2] != self._native_hw:
-            raise DataFormatError(f"{path}: expected a {self._native_hw[1]}x{self._native_hw[0]} image like the first frame, got {image.shape[1]}x{image.shape[0]}")
-        image = resize_rgb(image, self._hw)
+        image = resize_rgb(read_rgb(path, self._native_hw), self._hw)
         depth = None
         if self._depths is not None:
-            depth = read_depth_png(self._depths[index], self.depth_scale)
+            depth = read_depth_png(self._depths[index], self.depth_scale, expected_hw=self._native_hw)
             depth = resize_depth(depth, self._hw)
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(), name=path.stem)
 
@@ -93,16 +92,27 @@ class DVMVSDataset(PreloadedDataset):
         """Frame ``index``'s depth and intrinsics as :meth:`frame` gives them, without decoding the RGB image."""
         if self._depths is None:
             return None, self._K.copy()
-        depth = resize_depth(read_depth_png(self._depths[index], self.depth_scale), self._hw)
+        depth = resize_depth(read_depth_png(self._depths[index], self.depth_scale, expected_hw=self._native_hw), self._hw)
         return depth, self._K.copy()
 
 
+@dataclass(frozen=True)
+class DVMVSConfig:
+    """The ``dataset=dvmvs`` node (configs/dataset/dvmvs.yaml)."""
+
+    root: Optional[str] = setting(None, "the scene folder (required; relative paths are taken from the current directory)")
+    scene: Optional[str] = setting(None, "the name written to metrics.json (default: the folder name)")
+    height: Optional[int] = setting(None, "resize every frame to height x width (intrinsics scaled); null = native size", ge=1)
+    width: Optional[int] = setting(None, "see height", ge=1)
+    depth_scale: float = setting(1000.0, "depth PNG units per metre (1000: millimetres)", gt=0)
+
+
 def open_dvmvs(cfg: Any) -> DVMVSDataset:
-    """``dataset=dvmvs``: keys root (required), height/width (optional resize), depth_scale."""
-    c = plain_config(cfg)
+    """``dataset=dvmvs``: keys root (required), height/width (optional resize), depth_scale, scene."""
+    c = node_from_config(DVMVSConfig, cfg, "dataset", label="dataset=dvmvs")
     return DVMVSDataset(
-        resolve_root(c, "dvmvs"),
-        size=requested_size(c),
-        depth_scale=float(c.get("depth_scale") or 1000.0),
-        scene=str(c.get("scene") or ""),
+        resolve_root({"root": c.root}, "dvmvs"),
+        size=requested_size({"height": c.height, "width": c.width}),
+        depth_scale=c.depth_scale,
+        scene=c.scene or "",
     )

@@ -6,9 +6,12 @@ and what was expected, so a broken dataset folder is diagnosed from the message 
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
+import warnings
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 import numpy as np
 from PIL import Image
@@ -88,11 +91,11 @@ def read_matrix(path: Path, rows: int, cols: int, what: str, allow_nonfinite: bo
 
 
 def check_intrinsics(K: np.ndarray, path: Path) -> np.ndarray:
-    """A plausible pinhole matrix: positive focal lengths and [0, 0, 1] last row."""
+    """A plausible pinhole matrix: finite, positive focal lengths and [0, 0, 1] last row."""
     K = np.asarray(K, dtype=np.float64)
     if K.shape == (4, 4):
         K = K[:3, :3]
-    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
         raise DataFormatError(
             f"{path}: expected a pinhole intrinsics matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}"
         )
@@ -121,6 +124,7 @@ def read_pose_lines(path: Path, n_expected: Optional[int], what: str, allow_nonf
             raise DataFormatError(f"{path}:{lineno}: expected last matrix row 0 0 0 1, got {pose[3].tolist()}")
         if not allow_nonfinite and not np.all(np.isfinite(pose)):
             raise DataFormatError(f"{path}:{lineno}: expected finite pose coefficients")
+        check_rigid_pose(pose, f"{path}:{lineno}")
         poses.append(pose)
     arr = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     if n_expected is not None and arr.shape[0] != n_expected:
@@ -136,29 +140,89 @@ def read_pose_file(path: Path, what: str = "a 4x4 camera-to-world pose") -> np.n
     pose = read_matrix(path, 4, 4, what, allow_nonfinite=True)
     if np.all(np.isfinite(pose)) and not np.allclose(pose[3], [0, 0, 0, 1], atol=1e-6):
         raise DataFormatError(f"{path}: expected {what} with last row 0 0 0 1, got {pose[3].tolist()}")
+    check_rigid_pose(pose, str(path))
     return pose
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB."""
+def check_rigid_pose(pose: np.ndarray, where: str) -> None:
+    """A finite camera-to-world pose must be a rigid motion of plausible size (lost, non-finite poses pass)."""
+    from livepose.core.validation import MAX_TRANSLATION_M, far_translation, non_rigid, rigid_message
+
+    stack = np.asarray(pose, dtype=np.float64).reshape(1, 4, 4)
+    if non_rigid(stack)[0]:
+        raise DataFormatError(f"{where}: the pose is not a camera-to-world rigid motion: {rigid_message(stack, 0)}")
+    if far_translation(stack)[0]:
+        raise DataFormatError(f"{where}: the pose's translation {stack[0, :3, 3].tolist()} is beyond {MAX_TRANSLATION_M:g} m")
+
+
+@contextlib.contextmanager
+def _decoding(path: Path, what: str) -> Iterator[None]:
+    """Any failure to decode an image is a DataFormatError naming the file; so is a decompression bomb.
+
+    PIL refuses images above ``Image.MAX_IMAGE_PIXELS`` x 2 with an error and warns above
+    ``MAX_IMAGE_PIXELS`` (89 M pixels); both are refused here, so a hostile PNG cannot
+    make a reader allocate gigabytes.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            yield
+    except DataFormatError:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise DataFormatError(f"{path}: refused as {what}: {exc}") from None
+    except MemoryError:
+        raise DataFormatError(f"{path}: refused as {what}: too large to decode") from None
+    except Exception as exc:  # noqa: BLE001 - PIL raises OSError, ValueError, SyntaxError, struct.error, zlib errors ...
+        raise DataFormatError(f"{path}: expected a readable {what}, got {type(exc).__name__}: {exc}") from None
+
+
+def read_rgb(path: Path, expected_hw: Optional[tuple[int, int]] = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB; ``expected_hw`` (height, width) is checked when given."""
     require_file(path, "a colour image")
-    try:
+    with _decoding(path, "colour image"):
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (OSError, SyntaxError) as exc:
-        raise DataFormatError(f"{path}: expected a readable colour image, got {exc}") from None
+            image = np.asarray(im.convert("RGB"))
+    if expected_hw is not None and image.shape[:2] != tuple(expected_hw):
+        raise DataFormatError(f"{path}: expected a {expected_hw[1]}x{expected_hw[0]} colour image like the first frame, "
+                              f"got {image.shape[1]}x{image.shape[0]}")
+    return image
 
 
-def read_depth_png(path: Path, scale: float, invalid: Optional[int] = None) -> np.ndarray:
-    """(H, W) float32 metres from a 16-bit PNG of ``scale`` units per metre; 0 = invalid."""
+#: PIL modes of 16-bit single-channel PNGs (some writers give 32-bit "I" with 16-bit values)
+_DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I")
+
+
+def check_depth_scale(value: Any, key: str = "dataset.depth_scale") -> float:
+    """A depth scale (PNG units per metre) must be a finite number > 0; ConfigError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{key}: expected the depth PNG's units per metre, a finite number > 0 (1000 for millimetres), got {value!r}")
+    return float(value)
+
+
+def read_depth_png(path: Path, scale: float, invalid: Optional[int] = None, expected_hw: Optional[tuple[int, int]] = None) -> np.ndarray:
+    """(H, W) float32 metres from a 16-bit PNG of ``scale`` units per metre; 0 = invalid.
+
+    An 8-bit, colour or multi-channel PNG is refused (8 bits cannot hold metric depth: a
+    millimetre PNG of 8 bits would end at 25 cm), and so is a size other than
+    ``expected_hw`` (height, width) when given: depth is never resized silently.
+    """
     require_file(path, "a 16-bit depth PNG")
-    try:
+    check_depth_scale(scale)
+    with _decoding(path, "16-bit depth PNG"):
         with Image.open(path) as im:
+            mode = im.mode
+            if mode not in _DEPTH_MODES:
+                raise DataFormatError(f"{path}: expected a single-channel 16-bit depth PNG, got PIL mode {mode!r}"
+                                      + (" (8 bits per pixel cannot hold metric depth)" if mode in ("L", "P", "1", "LA") else ""))
             raw = np.asarray(im)
-    except (OSError, SyntaxError) as exc:
-        raise DataFormatError(f"{path}: expected a readable 16-bit depth PNG, got {exc}") from None
     if raw.ndim != 2:
         raise DataFormatError(f"{path}: expected a single-channel 16-bit depth PNG, got shape {raw.shape}")
+    if expected_hw is not None and raw.shape != tuple(expected_hw):
+        raise DataFormatError(f"{path}: expected a {expected_hw[1]}x{expected_hw[0]} depth image (the size of the frame's "
+                              f"colour image), got {raw.shape[1]}x{raw.shape[0]}; depth is not resized silently")
+    if raw.dtype.kind == "i" and (raw.min(initial=0) < 0 or raw.max(initial=0) > 65535):
+        raise DataFormatError(f"{path}: expected 16-bit depth values 0..65535, got {int(raw.min())}..{int(raw.max())}")
     raw = raw.astype(np.uint32)
     depth = raw.astype(np.float32) / np.float32(scale)
     if invalid is not None:
@@ -185,11 +249,9 @@ def resize_depth(depth: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 def image_size_of(path: Path) -> tuple[int, int]:
     """(height, width) from the file header, without decoding."""
     require_file(path, "an image")
-    try:
+    with _decoding(path, "image"):
         with Image.open(path) as im:
             w, h = im.size
-    except (OSError, SyntaxError) as exc:
-        raise DataFormatError(f"{path}: expected a readable image, got {exc}") from None
     return h, w
 
 

@@ -16,16 +16,17 @@ offered to ``posestream=livepose`` when ``posestream.file`` is not set.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 import numpy as np
 
 from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
+    check_depth_scale,
     check_intrinsics,
     image_size_of,
-    plain_config,
     read_depth_png,
     read_matrix,
     read_pose_file,
@@ -38,6 +39,7 @@ from livepose.core.datasets.io import (
 )
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Frame
+from livepose.core.validation import node_from_config, setting
 
 
 def _numbered(folder: Path, ext: tuple[str, ...], what: str) -> dict[int, Path]:
@@ -62,7 +64,7 @@ class ScanNetDataset(PreloadedDataset):
                  depth_scale: float = 1000.0, livepose_file: Optional[str] = None, scene: str = ""):
         self.root = Path(root)
         self.scene = scene or self.root.name
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = check_depth_scale(depth_scale)
         colors = _numbered(require_dir(self.root / "color", "color/ with <i>.jpg frames"), (".jpg", ".jpeg", ".png"), "colour frames")
         depths = _numbered(require_dir(self.root / "depth", "depth/ with <i>.png frames"), (".png",), "depth frames")
         poses = _numbered(require_dir(self.root / "pose", "pose/ with <i>.txt camera-to-world matrices"), (".txt",), "pose files")
@@ -102,22 +104,32 @@ class ScanNetDataset(PreloadedDataset):
         self.livepose_stream_path: Optional[Path] = lp if lp.is_file() else None
 
     def frame(self, index: int) -> Frame:
-        image = resize_rgb(read_rgb(self._colors[index]), self._hw)
-        depth = read_depth_png(self._depths[index], self.depth_scale)
-        if depth.shape != self._depth_hw:
-            raise DataFormatError(f"{self._depths[index]}: expected {self._depth_hw[1]}x{self._depth_hw[0]} depth like the first frame, got {depth.shape[1]}x{depth.shape[0]}")
-        depth = resize_depth(depth, self._hw)
+        image = resize_rgb(read_rgb(self._colors[index], self._color_hw), self._hw)
+        depth = resize_depth(read_depth_png(self._depths[index], self.depth_scale, expected_hw=self._depth_hw), self._hw)
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(), name=str(self._ids[index]))
+
+
+@dataclass(frozen=True)
+class ScanNetConfig:
+    """The ``dataset=scannet`` node (configs/dataset/scannet.yaml)."""
+
+    root: Optional[str] = setting(None, "the scene folder, e.g. scans/scene0000_00 (required)")
+    scene: Optional[str] = setting(None, "the name written to metrics.json (default: the folder name)")
+    height: Optional[int] = setting(None, "common size of colour and depth; null = the depth size (640x480)", ge=1)
+    width: Optional[int] = setting(None, "see height", ge=1)
+    intrinsics_from: Literal["color", "depth"] = setting("color", "which intrinsics file is scaled to the common size")
+    depth_scale: float = setting(1000.0, "depth PNG units per metre (millimetres)", gt=0)
+    livepose_file: Optional[str] = setting(None, "the scene's LivePose pose stream (default: <root>/livepose_poses.txt when present)")
 
 
 def open_scannet(cfg: Any) -> ScanNetDataset:
     """``dataset=scannet``: root (required), height/width, intrinsics_from, depth_scale, livepose_file."""
-    c = plain_config(cfg)
+    c = node_from_config(ScanNetConfig, cfg, "dataset", label="dataset=scannet")
     return ScanNetDataset(
-        resolve_root(c, "scannet"),
-        size=requested_size(c),
-        intrinsics_from=str(c.get("intrinsics_from") or "color"),
-        depth_scale=float(c.get("depth_scale") or 1000.0),
-        livepose_file=c.get("livepose_file") or None,
-        scene=str(c.get("scene") or ""),
+        resolve_root({"root": c.root}, "scannet"),
+        size=requested_size({"height": c.height, "width": c.width}),
+        intrinsics_from=c.intrinsics_from,
+        depth_scale=c.depth_scale,
+        livepose_file=c.livepose_file or None,
+        scene=c.scene or "",
     )

@@ -16,6 +16,7 @@ for the depth image).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -23,9 +24,9 @@ import numpy as np
 
 from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
+    check_depth_scale,
     check_intrinsics,
     image_size_of,
-    plain_config,
     read_depth_png,
     read_matrix,
     read_pose_file,
@@ -37,6 +38,7 @@ from livepose.core.datasets.io import (
 )
 from livepose.core.errors import DataFormatError
 from livepose.core.interfaces import Frame
+from livepose.core.validation import node_from_config, setting
 
 _NAME = re.compile(r"^frame-(\d+)\.(color\.png|color\.jpg|depth\.png|pose\.txt)$")
 
@@ -47,7 +49,7 @@ class SevenScenesDataset(PreloadedDataset):
     def __init__(self, root: Path, size: Optional[tuple[int, int]] = None, depth_scale: float = 1000.0, scene: str = ""):
         self.root = Path(root)
         self.scene = scene or f"{self.root.parent.name}/{self.root.name}"
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = check_depth_scale(depth_scale)
         files: dict[str, dict[int, Path]] = {"color": {}, "depth": {}, "pose": {}}
         for p in self.root.iterdir():
             m = _NAME.match(p.name)
@@ -73,18 +75,32 @@ class SevenScenesDataset(PreloadedDataset):
             k_path = self.root.parent / "camera-intrinsics.txt"
         K = check_intrinsics(read_matrix(k_path, 3, 3, "3x3 camera intrinsics (camera-intrinsics.txt)"), k_path)
         self._depth_hw = image_size_of(self._depths[0])
+        self._color_hw = image_size_of(self._colors[0])
         self._hw = tuple(size) if size is not None else self._depth_hw
         self._K = intrinsics_for_size(K, self._depth_hw, self._hw)
 
     def frame(self, index: int) -> Frame:
-        image = resize_rgb(read_rgb(self._colors[index]), self._hw)
-        depth = resize_depth(read_depth_png(self._depths[index], self.depth_scale, invalid=65535), self._hw)
+        image = resize_rgb(read_rgb(self._colors[index], self._color_hw), self._hw)
+        depth = read_depth_png(self._depths[index], self.depth_scale, invalid=65535, expected_hw=self._depth_hw)
+        depth = resize_depth(depth, self._hw)
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(),
                      name=f"frame-{self._ids[index]:06d}")
 
 
+@dataclass(frozen=True)
+class SevenScenesConfig:
+    """The ``dataset=sevenscenes`` node (configs/dataset/sevenscenes.yaml)."""
+
+    root: Optional[str] = setting(None, "the sequence folder, e.g. chess/seq-01 (required)")
+    scene: Optional[str] = setting(None, "the name written to metrics.json (default: <parent>/<folder>)")
+    height: Optional[int] = setting(None, "common size of colour and depth; null = the depth size", ge=1)
+    width: Optional[int] = setting(None, "see height", ge=1)
+    depth_scale: float = setting(1000.0, "depth PNG units per metre (millimetres)", gt=0)
+
+
 def open_sevenscenes(cfg: Any) -> SevenScenesDataset:
-    """``dataset=sevenscenes``: root (required), height/width, depth_scale."""
-    c = plain_config(cfg)
-    return SevenScenesDataset(resolve_root(c, "sevenscenes"), size=requested_size(c),
-                              depth_scale=float(c.get("depth_scale") or 1000.0), scene=str(c.get("scene") or ""))
+    """``dataset=sevenscenes``: root (required), height/width, depth_scale, scene."""
+    c = node_from_config(SevenScenesConfig, cfg, "dataset", label="dataset=sevenscenes")
+    return SevenScenesDataset(resolve_root({"root": c.root}, "sevenscenes"),
+                              size=requested_size({"height": c.height, "width": c.width}),
+                              depth_scale=c.depth_scale, scene=c.scene or "")

@@ -18,6 +18,7 @@ freiburg1-3), unless the folder has a ``K.txt`` (3x3, or ``dataset.intrinsics_fi
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -25,9 +26,9 @@ import numpy as np
 
 from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
+    check_depth_scale,
     check_intrinsics,
     image_size_of,
-    plain_config,
     read_depth_png,
     read_matrix,
     read_rgb,
@@ -39,6 +40,7 @@ from livepose.core.datasets.io import (
 )
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Frame
+from livepose.core.validation import node_from_config, setting
 
 
 def read_timestamped_list(path: Path, n_fields: int, what: str) -> tuple[np.ndarray, list[list[str]]]:
@@ -145,7 +147,7 @@ class TUMDataset(PreloadedDataset):
                  max_dt: float = 0.02, max_gt_gap: float = 0.1, min_associated: float = 0.5, scene: str = ""):
         self.root = Path(root)
         self.scene = scene or self.root.name
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = check_depth_scale(depth_scale)
         t_rgb, rgb_rest = read_timestamped_list(self.root / "rgb.txt", 2, "timestamp filename")
         t_depth, depth_rest = read_timestamped_list(self.root / "depth.txt", 2, "timestamp filename")
         pairs = associate(t_rgb, t_depth, max_dt)
@@ -170,32 +172,41 @@ class TUMDataset(PreloadedDataset):
         return self._stamps.copy()
 
     def frame(self, index: int) -> Frame:
-        image = resize_rgb(read_rgb(self._rgb[index]), self._hw)
-        depth = resize_depth(read_depth_png(self._depth[index], self.depth_scale), self._hw)
+        image = resize_rgb(read_rgb(self._rgb[index], self._native_hw), self._hw)
+        depth = resize_depth(read_depth_png(self._depth[index], self.depth_scale, expected_hw=self._native_hw), self._hw)
         return Frame(index=index, image=image, intrinsics=self._K.copy(), depth=depth, gt_pose=self._poses[index].copy(),
                      name=f"{self._stamps[index]:.6f}")
 
 
+@dataclass(frozen=True)
+class TUMConfig:
+    """The ``dataset=tum`` node (configs/dataset/tum.yaml)."""
+
+    root: Optional[str] = setting(None, "the sequence folder (required)")
+    scene: Optional[str] = setting(None, "the name written to metrics.json (default: the folder name)")
+    fx: float = setting(525.0, "focal length x in pixels (TUM ships no intrinsics file)", gt=0)
+    fy: float = setting(525.0, "focal length y in pixels", gt=0)
+    cx: float = setting(319.5, "principal point x in pixels")
+    cy: float = setting(239.5, "principal point y in pixels")
+    intrinsics_file: Optional[str] = setting(None, "a 3x3 K file (relative to root); default: <root>/K.txt when present")
+    height: Optional[int] = setting(None, "resize every frame to height x width; null = native size", ge=1)
+    width: Optional[int] = setting(None, "see height", ge=1)
+    depth_scale: float = setting(5000.0, "depth PNG units per metre (TUM: 5000)", gt=0)
+    max_dt: float = setting(0.02, "seconds between an rgb image and its depth image", ge=0)
+    max_gt_gap: float = setting(0.1, "seconds between the ground-truth samples a pose is interpolated from", ge=0)
+
+
 def open_tum(cfg: Any) -> TUMDataset:
     """``dataset=tum``: root (required), fx/fy/cx/cy, height/width, depth_scale, max_dt, max_gt_gap."""
-    c = plain_config(cfg)
-    try:
-        fx, fy, cx, cy = (float(c.get(k) if c.get(k) is not None else d) for k, d in (("fx", 525.0), ("fy", 525.0), ("cx", 319.5), ("cy", 239.5)))
-    except (TypeError, ValueError):
-        raise ConfigError(f"dataset=tum: fx, fy, cx, cy must be numbers, got {[c.get(k) for k in ('fx', 'fy', 'cx', 'cy')]}") from None
-    if fx <= 0 or fy <= 0:
-        raise ConfigError(f"dataset=tum: fx and fy must be positive, got {fx}, {fy}")
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    root = resolve_root(c, "tum")
-    k_file = c.get("intrinsics_file")
-    k_path = Path(k_file) if k_file else root / "K.txt"
+    c = node_from_config(TUMConfig, cfg, "dataset", label="dataset=tum")
+    K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+    root = resolve_root({"root": c.root}, "tum")
+    k_path = Path(c.intrinsics_file) if c.intrinsics_file else root / "K.txt"
     if not k_path.is_absolute():
         k_path = root / k_path
-    if k_file or k_path.is_file():
+    if c.intrinsics_file or k_path.is_file():
         K = check_intrinsics(read_matrix(k_path, 3, 3, "3x3 camera intrinsics"), k_path)
     return TUMDataset(
-        root, K, size=requested_size(c),
-        depth_scale=float(c.get("depth_scale") or 5000.0),
-        max_dt=float(c.get("max_dt") or 0.02), max_gt_gap=float(c.get("max_gt_gap") or 0.1),
-        scene=str(c.get("scene") or ""),
+        root, K, size=requested_size({"height": c.height, "width": c.width}),
+        depth_scale=c.depth_scale, max_dt=c.max_dt, max_gt_gap=c.max_gt_gap, scene=c.scene or "",
     )

@@ -17,7 +17,7 @@ __all__ = ["PoseStream", "posestream_specs", "make_posestream", "read_posestream
 
 
 def _make_static(cfg: Any, dataset: Any) -> PoseStream:
-    from livepose.core.posestream.static import make_static
+    from livepose.core.posestream.specs_impl import make_static
 
     return make_static(cfg, dataset)
 

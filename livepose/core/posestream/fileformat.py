@@ -7,8 +7,11 @@
 ``issued`` is the index of the frame at which the SLAM system issued the estimate,
 ``frame`` the frame it refers to (``frame <= issued``), then the 3x4 camera-to-world
 matrix (metres, OpenCV camera axes) row-major. Non-finite coefficients (``nan``,
-``inf``) mean tracking was lost for that frame. Blank lines and ``#`` comment lines are
-ignored. Estimates issued at the same index form one update event; at time t the pose
+``inf``) mean tracking was lost for that frame; a finite 3x3 block must be a rotation
+(orthonormal within :data:`~livepose.core.validation.ROTATION_TOLERANCE`, det +1) and
+the translation within :data:`~livepose.core.validation.MAX_TRANSLATION_M`. Indices are
+integers in 0 .. 2^53 - 1. Lines end in LF, CRLF or CR. Blank lines and ``#`` comment
+lines are ignored; a file with no estimate at all is refused. Estimates issued at the same index form one update event; at time t the pose
 of frame f is the last estimate for f issued at or before t (file order breaks ties).
 
 The reader parses the whole buffer with numpy (a few million lines in seconds) and only
@@ -127,8 +130,15 @@ def read_posestream(path: PathLike) -> PoseStream:
     """
     path = Path(path)
     if not path.is_file():
+        if path.is_dir():
+            raise DataFormatError(f"{path}: is a folder; expected a LivePose pose-stream file ({N_FIELDS} numbers per line)")
         raise DataFormatError(f"{path}: missing pose-stream file (expected LivePose format, {N_FIELDS} numbers per line)")
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot read the pose-stream file ({exc.strerror or exc})") from None
+    if b"\r" in data:  # CRLF (Windows) and CR-only (classic Mac) line endings: one line each
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
     parts, lines = [], []
     pos, lineno = 0, 1
     while pos < len(data):
@@ -144,7 +154,15 @@ def read_posestream(path: PathLike) -> PoseStream:
         pos = end
     rows = np.concatenate(parts) if parts else np.zeros((0, N_FIELDS))
     row_lines = np.concatenate(lines) if lines else np.zeros(0, dtype=np.int64)
+    if rows.shape[0] == 0:
+        what = "is empty" if not data.strip() else "holds no pose estimate (only blank or comment lines)"
+        raise DataFormatError(f"{path}: {what}; expected LivePose estimates, {N_FIELDS} numbers per line "
+                              "(issued frame, frame, 3x4 camera-to-world row-major)")
     return _rows_to_stream(path, rows, row_lines)
+
+
+#: the largest index the reader accepts: every integer up to it is exact in the float64 parse
+MAX_INDEX = 2**53 - 1
 
 
 def _rows_to_stream(path: Path, rows: np.ndarray, row_lines: np.ndarray) -> PoseStream:
@@ -159,6 +177,11 @@ def _rows_to_stream(path: Path, rows: np.ndarray, row_lines: np.ndarray) -> Pose
         if neg.any():
             k = int(np.flatnonzero(neg)[0])
             raise DataFormatError(f"{path}:{row_lines[k]}: field {col + 1} ({what}) must be a non-negative integer, got {int(v[k])}")
+        huge = v > MAX_INDEX
+        if huge.any():
+            k = int(np.flatnonzero(huge)[0])
+            raise DataFormatError(f"{path}:{row_lines[k]}: field {col + 1} ({what}) is {float(v[k]):.6g}, beyond the largest "
+                                  f"index this reader takes exactly (2^53 - 1)")
     issued = idx[:, 0].astype(np.int64)
     frame = idx[:, 1].astype(np.int64)
     future = frame > issued
@@ -171,12 +194,28 @@ def _rows_to_stream(path: Path, rows: np.ndarray, row_lines: np.ndarray) -> Pose
     poses = np.zeros((rows.shape[0], 4, 4))
     poses[:, :3, :] = rows[:, 2:].reshape(-1, 3, 4)
     poses[:, 3, 3] = 1.0
+    _check_rigid(path, poses, row_lines)
     meta = {"file": str(path)}
     if issued.size and np.any(np.diff(issued) < 0):
         order = np.argsort(issued, kind="stable")
         issued, frame, poses = issued[order], frame[order], poses[order]
         meta["sorted"] = True
     return PoseStream(issued=issued, frame=frame, poses=poses, meta=meta)
+
+
+def _check_rigid(path: Path, poses: np.ndarray, row_lines: np.ndarray) -> None:
+    """A finite estimate must be a rigid motion of a plausible size (file:line of the first that is not)."""
+    from livepose.core.validation import MAX_TRANSLATION_M, far_translation, non_rigid, rigid_message
+
+    bad = non_rigid(poses)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise DataFormatError(f"{path}:{row_lines[k]}: the estimate is not a camera-to-world rigid motion: {rigid_message(poses, k)}")
+    far = far_translation(poses)
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        raise DataFormatError(f"{path}:{row_lines[k]}: translation {poses[k, :3, 3].tolist()} is beyond {MAX_TRANSLATION_M:g} m "
+                              "from the origin (a corrupt estimate; use nan for a lost frame)")
 
 
 def format_rows(stream: PoseStream) -> np.ndarray:
@@ -191,10 +230,23 @@ def format_rows(stream: PoseStream) -> np.ndarray:
 def write_posestream(path: PathLike, stream: PoseStream, header: str = "") -> Path:
     """Write ``stream`` in the LivePose format; floats as ``%.17g`` so reading it back is exact.
 
-    ``header`` lines are written as ``#`` comments.
+    ``header`` lines are written as ``#`` comments. Written to a temporary file first,
+    then renamed: a full disk never leaves a truncated stream.
     """
+    from livepose.core.atomic import ensure_dir, replacing
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        from livepose.core.errors import OutputError
+
+        raise OutputError(f"{path}: is a folder; expected the name of the pose-stream file to write")
+    ensure_dir(path.parent)
+    with replacing(path) as tmp:
+        _write_rows(tmp, stream, header)
+    return path
+
+
+def _write_rows(path: Path, stream: PoseStream, header: str) -> None:
     issued = np.asarray(stream.issued, dtype=np.int64)
     frame = np.asarray(stream.frame, dtype=np.int64)
     coeffs = np.asarray(stream.poses, dtype=np.float64)[:, :3, :].reshape(-1, 12)
@@ -210,4 +262,3 @@ def write_posestream(path: PathLike, stream: PoseStream, header: str = "") -> Pa
             flat[:, 1] = frame[s:e].tolist()
             flat[:, 2:] = coeffs[s:e].tolist()
             fh.write((line_fmt * (e - s)) % tuple(flat.ravel().tolist()))
-    return path

@@ -7,6 +7,8 @@ for tests and the demo; ``dataset.scene=N`` picks the room, ``dataset.seed`` var
 from __future__ import annotations
 
 import functools
+import math
+from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
@@ -16,6 +18,7 @@ from livepose.core.datasets.synthetic.room import Room, make_room
 from livepose.core.datasets.synthetic.trajectory import handheld_trajectory
 from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Frame
+from livepose.core.validation import node_from_config, setting
 
 __all__ = ["SyntheticDataset", "open_synthetic", "synthetic_intrinsics"]
 
@@ -60,6 +63,10 @@ class SyntheticDataset(PreloadedDataset):
             raise ConfigError(f"dataset.height and dataset.width must be >= 8, got {height} x {width}")
         if not 0.1 <= loops <= 10:
             raise ConfigError(f"dataset.loops must be in [0.1, 10], got {loops}")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ConfigError(f"dataset.fps must be a finite frame rate > 0, got {fps}")
+        if not 0 < hfov_deg < 180:
+            raise ConfigError(f"dataset.hfov_deg must be in (0, 180) degrees, got {hfov_deg}")
         self.scene_index = int(scene)
         self.seed = int(seed)
         self.scene = f"room{self.scene_index}" + (f"-seed{self.seed}" if self.seed else "")
@@ -106,27 +113,22 @@ class SyntheticDataset(PreloadedDataset):
         return trimesh.Trimesh(self.room.vertices.copy(), self.room.faces.copy(), face_colors=colors, process=False)
 
 
-def open_synthetic(cfg: Any) -> SyntheticDataset:
-    """``dataset=synthetic``: keys scene, seed, height, width, n_frames, fps, loops, hfov_deg."""
-    from livepose.core.datasets.io import plain_config
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """The ``dataset=synthetic`` node (configs/dataset/synthetic.yaml)."""
 
-    c = plain_config(cfg)
-    known = {"name", "scene", "seed", "height", "width", "n_frames", "fps", "loops", "hfov_deg"}
-    unknown = sorted(set(c) - known)
-    if unknown:
-        raise ConfigError(f"dataset=synthetic: unknown keys {unknown}; known: {sorted(known)}")
-    try:
-        return SyntheticDataset(
-            scene=int(c.get("scene") or 0),
-            seed=int(c.get("seed") or 0),
-            height=int(c.get("height") or 240),
-            width=int(c.get("width") or 320),
-            n_frames=int(c.get("n_frames") or 400),
-            fps=float(c.get("fps") or 30.0),
-            loops=float(c.get("loops") or 1.25),
-            hfov_deg=float(c.get("hfov_deg") or 65.0),
-        )
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"dataset=synthetic: bad value in {c}: {exc}") from None
+    scene: int = setting(0, "room number: every number is a different room", ge=0)
+    seed: int = setting(0, "varies room, textures and camera path together", ge=0)
+    height: int = setting(240, "image height in pixels", ge=8)
+    width: int = setting(320, "image width in pixels", ge=8)
+    n_frames: int = setting(400, "sequence length", ge=2)
+    fps: float = setting(30.0, "frame rate of the camera path", gt=0)
+    loops: float = setting(1.25, "laps round the room; > 1 revisits the start", ge=0.1, le=10)
+    hfov_deg: float = setting(65.0, "horizontal field of view in degrees", gt=0, lt=180)
+
+
+def open_synthetic(cfg: Any) -> SyntheticDataset:
+    """``dataset=synthetic``: keys scene, seed, height, width, n_frames, fps, loops, hfov_deg (each checked)."""
+    c = node_from_config(SyntheticConfig, cfg, "dataset", label="dataset=synthetic")
+    return SyntheticDataset(scene=c.scene, seed=c.seed, height=c.height, width=c.width, n_frames=c.n_frames,
+                            fps=c.fps, loops=c.loops, hfov_deg=c.hfov_deg)
