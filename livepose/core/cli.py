@@ -8,6 +8,7 @@ does not pay for torch.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -51,10 +52,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     try:
         rc = module.main(rest)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 0
     except LiveposeError as exc:
         print(f"livepose {name}: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # a file or folder the command could not read or write
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"livepose {name}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"livepose {name}: interrupted", file=sys.stderr)
+        return 130
     return int(rc or 0)
+
+
+def _quiet_stdout() -> None:
+    """The reader of stdout went away (``livepose plugins | head``): send the rest nowhere, quietly.
+
+    Without this, Python's final flush at exit would print another BrokenPipeError.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout is not a real file (a test's capture)
+        pass
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -24,14 +24,22 @@ def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConf
     """Compose ``config_name`` with hydra overrides, outside of ``@hydra.main``.
 
     Used by tests and by subcommands that need no run directory (``bench``, ``posestream``).
+    A malformed override or an unknown config option is a ``ConfigError`` with hydra's message.
     """
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from livepose.core.errors import ConfigError
 
     GlobalHydra.instance().clear()
-    with initialize_config_module(config_module=CONFIG_MODULE, version_base=VERSION_BASE):
-        cfg = hydra_compose(config_name=config_name, overrides=_searchpath_override(overrides), return_hydra_config=False)
+    try:
+        with initialize_config_module(config_module=CONFIG_MODULE, version_base=VERSION_BASE):
+            cfg = hydra_compose(config_name=config_name, overrides=_searchpath_override(overrides), return_hydra_config=False)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(f"overrides {list(overrides)}: {str(exc).strip()}") from None
     return cfg
 
 
@@ -39,16 +47,37 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
     """Run ``task`` under ``@hydra.main`` with ``argv`` (overrides, ``-m``, ``--cfg`` ...).
 
     This gives every hydra feature (run dirs, multirun, sweepers, launchers, logging).
-    """
-    import hydra
 
-    old_argv = sys.argv
+    Hydra's own failures (a malformed override, an output folder it cannot create) are
+    raised as ``ConfigError`` / ``OutputError`` with hydra's message instead of hydra's
+    printed traceback: ``HYDRA_FULL_ERROR`` is set for the call so that they reach here.
+    """
+    import os
+
+    import hydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from livepose.core.errors import ConfigError, OutputError
+
+    old_argv, old_full = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
     sys.argv = [prog, *_searchpath_override(list(argv))]
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         decorated = hydra.main(config_path="pkg://" + CONFIG_MODULE, config_name=config_name, version_base=VERSION_BASE)(task)
         return decorated()
+    except (HydraException, OmegaConfBaseException) as exc:
+        cause = exc.__cause__
+        text = str(exc).strip() + (f" ({str(cause).strip()})" if isinstance(cause, OmegaConfBaseException) else "")
+        raise ConfigError(text) from None
+    except OSError as exc:
+        raise OutputError(f"{exc.filename or prog}: {exc.strerror or exc} (hydra could not prepare the output folder)") from None
     finally:
         sys.argv = old_argv
+        if old_full is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = old_full
 
 
 def to_plain(node: Any) -> Any:

@@ -353,7 +353,7 @@ def _setup(cfg: Any, settings: RunSettings) -> _Setup:
     strategy = make_strategy(get(cfg, "strategy"))
     parts = _plugin_step("method", method_name, lambda: method_spec.build(get(cfg, "method")))
     parts.info.setdefault("name", method_name)
-    session = OnlineSession(parts, strategy, get(cfg, "filter"))
+    session = _plugin_step("method", method_name, lambda: OnlineSession(parts, strategy, get(cfg, "filter")))
     n = len(dataset) if settings.max_frames is None else min(len(dataset), settings.max_frames)
     inputs = run_inputs(to_plain(cfg), dataset=raw_dataset, stream_file=stream.meta.get("file"),
                         weights=parts.info.get("weights"), n_frames=n)

@@ -209,25 +209,17 @@ def write_state(path: PathLike, state: Any, kind: str) -> Path:
     except ValueError as exc:  # pragma: no cover - encode_state tags every non-finite float
         raise TypeError(f"{kind}: cannot be written as JSON: {exc}") from None
     arrays[_TREE] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
-    tmp = path.with_name(f".{path.name}.tmp")
+    from livepose.core.atomic import ensure_dir, replacing
+
+    ensure_dir(path.parent)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_file(arrays, str(tmp), metadata={"format": STATE_FORMAT, "kind": kind})
-        os.replace(tmp, path)
-    except OSError as exc:
-        _remove_quietly(tmp)
-        raise OutputError(f"{path}: cannot write the {kind} checkpoint ({exc.strerror or exc})") from None
-    except BaseException:
-        _remove_quietly(tmp)
-        raise
+        with replacing(path) as tmp:
+            save_file(arrays, str(tmp), metadata={"format": STATE_FORMAT, "kind": kind})
+    except OutputError as exc:
+        raise OutputError(f"cannot write the {kind} checkpoint: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - safetensors reports a full disk as its own error type
+        raise OutputError(f"{path}: cannot write the {kind} checkpoint ({type(exc).__name__}: {exc})") from None
     return path
-
-
-def _remove_quietly(path: Path) -> None:
-    try:
-        path.unlink()
-    except OSError:
-        pass
 
 
 def read_state(path: PathLike, kind: str, what: str = "checkpoint") -> Any:

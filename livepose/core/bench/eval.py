@@ -64,7 +64,7 @@ def _one_run(overrides: list[str], out_dir: Path) -> tuple[dict[str, Any], float
     from livepose.core.config import compose
     from livepose.core.runner import run_online
 
-    cfg = compose("run", overrides)
+    cfg = compose("run", [*overrides, "overwrite=true"])  # a kept --out folder is measured again, never skipped
     t0, c0 = time.perf_counter(), _cpu_s()
     metrics = run_online(cfg, out_dir)
     return metrics, time.perf_counter() - t0, _cpu_s() - c0

@@ -30,4 +30,7 @@ def main(argv: Sequence[str]) -> int:
         print(f"livepose bench: unknown benchmark {name!r}; available: {', '.join(names) or '(none)'}", file=sys.stderr)
         return 2
     module = importlib.import_module(f"livepose.core.bench.{name}")
+    if any(a in ("-h", "--help") for a in rest):
+        print(f"usage: livepose bench {name} [hydra overrides | options]\n\n{(module.__doc__ or '').strip()}")
+        return 0
     return int(module.main(rest) or 0)

@@ -98,6 +98,8 @@ def _simulate(args: list[str]) -> int:
             rest.append(a)
     if not out:
         raise ConfigError("livepose posestream simulate: posestream.out=FILE is required (where to write the stream)")
+    if Path(out).is_dir():
+        raise ConfigError(f"livepose posestream simulate: posestream.out={out} is a folder; give the name of the file to write")
     cfg = compose("posestream_cli", rest)
     dataset = open_dataset(cfg.dataset)
     stream = make_posestream(cfg.posestream, dataset)
@@ -131,6 +133,9 @@ def main(argv: Sequence[str]) -> int:
         print(USAGE)
         return 0 if args else 2
     sub, rest = args[0], args[1:]
+    if sub == "simulate" and any(a in ("-h", "--help") for a in rest):
+        print(USAGE)
+        return 0
     if sub == "simulate":
         return _simulate(rest)
     if sub == "stats":

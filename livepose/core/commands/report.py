@@ -3,10 +3,12 @@
 Reads every metrics.json under the given run or multirun directories and writes, in
 ``--out`` (default: the first DIR):
 
-- table.md and table.csv: one row per (method, integration, strategy) and method
-  variant (runs whose method settings differ, e.g. other weights, are rows of their own,
-  labelled with the settings that differ), each metric the mean over scenes (runs of
-  one scene are averaged first), best per method in bold;
+- table.md and table.csv: one row per (method, integration, strategy) and config
+  variant (runs whose result-shaping settings differ, e.g. other weights or another
+  ``filter.update_threshold_m``, are rows of their own, labelled with the settings that
+  differ), each metric the mean over scenes (runs of one scene are averaged first), best
+  per method in bold; column Scenes counts the scenes averaged ("1 of 2": a scene with
+  null metrics, named below the table, is counted but not averaged);
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
   strategy, one panel per method and scene, update events (events.jsonl) marked.
 
@@ -25,7 +27,8 @@ from typing import Sequence
 from livepose.core.evaluation.rundir import RunDir, find_runs
 from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table, variant_labels
 
-CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "n_scenes", "n_runs", "scenes")
+CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "n_scenes", "n_scored_scenes", "unscored_scenes",
+               "n_runs", "n_unscored_runs", "scenes")
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
@@ -88,6 +91,27 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     return n_lines
 
 
+def table_note(rows: Sequence[dict], n_runs: int) -> str:
+    """The line under the table: what was averaged, and every row with null metrics."""
+    scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
+    counts = {(r["n_scored_scenes"], r["n_scenes"]) for r in rows}
+    if counts == {(1, 1)} and len(scenes) == 1:
+        what = f"scene {scenes[0]}"
+    elif len(counts) == 1 and next(iter(counts))[0] == next(iter(counts))[1]:
+        what = f"mean over {next(iter(counts))[1]} scenes"
+    else:
+        what = "means over the scenes of each row (column Scenes)"
+    note = f"{n_runs} run(s); {what}; metrics in metres, latency per bundle."
+    nulls = [r for r in rows if r["n_unscored_runs"]]
+    if nulls:
+        items = [f"{r['method']} {STRATEGY_LABELS.get(r['strategy'], r['strategy'])}"
+                 + (f" [{r['variant']}]" if r["variant"] else "") + f": {r['n_unscored_runs']} run(s) unscored"
+                 + (f" (scenes not averaged: {r['unscored_scenes'].replace(';', ', ')})" if r["unscored_scenes"] else "")
+                 for r in nulls]
+        note += "\nNull metrics (nothing was scored; not averaged, counted in Scenes): " + "; ".join(items) + "."
+    return note
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="livepose report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dirs", nargs="+", help="run or multirun directories (searched recursively for metrics.json)")
@@ -100,9 +124,7 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = aggregate_rows([r.metrics for r in runs])
     table = format_table(rows)
-    n_scenes = max(r["n_scenes"] for r in rows)
-    scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
-    note = f"{len(runs)} run(s); " + (f"mean over {n_scenes} scenes" if n_scenes > 1 else f"scene {scenes[0]}") + "; metrics in metres, latency per bundle."
+    note = table_note(rows, len(runs))
     (out / "table.md").write_text(f"{table}\n\n{note}\n")
     write_csv(rows, out / "table.csv")
     n_lines = plot_fscore_over_time(runs, out / "fscore_over_time.png")

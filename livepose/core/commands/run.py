@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Sequence
 
-from livepose.core.errors import LiveposeError
+from livepose.core.errors import LiveposeError, OutputError
 
 log = logging.getLogger("livepose.run")
 
@@ -45,6 +45,11 @@ def run_task(cfg: Any, errors: list) -> Any:
     except LiveposeError as exc:
         log.error("%s", exc)
         errors.append(exc)
+        return None
+    except OSError as exc:  # not through livepose's own writers (e.g. a plugin's file)
+        error = OutputError(f"{exc.filename or out_dir}: {exc.strerror or exc}")
+        log.error("%s", error)
+        errors.append(error)
         return None
     from livepose.core.evaluation import format_table
 

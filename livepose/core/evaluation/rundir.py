@@ -37,7 +37,33 @@ def read_metrics(path: Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED_METRICS_KEYS if k not in data]
     if missing:
         raise DataFormatError(f"{path}: missing field(s) {missing} (a run's metrics.json names its method and strategy)")
+    _check_types(path, data)
     return data
+
+
+#: metrics.json fields the report reads, and the JSON types each may have
+_TEXT_FIELDS = ("method", "strategy", "integration", "dataset", "scene", "posestream")
+_NUMBER_FIELDS = ("acc", "comp", "chamfer", "prec", "recall", "fscore", "latency_new_ms", "latency_update_ms",
+                  "n_frames", "n_checkpoints", "n_unscored_checkpoints")
+_MAPPING_FIELDS = ("method_config", "filter", "fingerprint_inputs")
+
+
+def _check_types(path: Path, data: dict[str, Any]) -> None:
+    """Each field the report reads has the type it must have (a DataFormatError naming the field otherwise)."""
+    for k in _TEXT_FIELDS:
+        v = data.get(k)
+        if k in REQUIRED_METRICS_KEYS and not (isinstance(v, str) and v):
+            raise DataFormatError(f"{path}: field {k!r} must be a non-empty string, got {json.dumps(v)[:60]}")
+        if v is not None and not isinstance(v, (str, int)) or isinstance(v, bool):
+            raise DataFormatError(f"{path}: field {k!r} must be a string, got {json.dumps(v)[:60]}")
+    for k in _NUMBER_FIELDS:
+        v = data.get(k)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise DataFormatError(f"{path}: field {k!r} must be a number or null, got {json.dumps(v)[:60]}")
+    for k in _MAPPING_FIELDS:
+        v = data.get(k)
+        if v is not None and not isinstance(v, dict):
+            raise DataFormatError(f"{path}: field {k!r} must be an object or null, got {json.dumps(v)[:60]}")
 
 
 def _float(value: str) -> Optional[float]:
@@ -105,18 +131,24 @@ class RunDir:
     @classmethod
     def read(cls, metrics_path: Path) -> "RunDir":
         run = cls(metrics_path.parent, read_metrics(metrics_path))
-        if "method_config" not in run.metrics:  # written before metrics.json held it: hydra's copy
-            hydra_cfg = metrics_path.parent / ".hydra" / "config.yaml"
-            if hydra_cfg.is_file():
-                from omegaconf import OmegaConf
+        hydra_cfg = metrics_path.parent / ".hydra" / "config.yaml"
+        needs = [k for k in ("method_config", "fingerprint_inputs") if k not in run.metrics]
+        if needs and hydra_cfg.is_file():  # written before metrics.json held them: hydra's copy of the config
+            from omegaconf import OmegaConf
 
-                try:
-                    node = OmegaConf.load(hydra_cfg).get("method")
-                    run.metrics["method_config"] = OmegaConf.to_container(node, resolve=False) if node is not None else None
-                except Exception as exc:  # noqa: BLE001 - the run stays readable; only its variant label is lost
-                    warnings.warn(f"{hydra_cfg}: cannot read the run's method settings ({type(exc).__name__}: {exc}); "
-                                  "`livepose report` cannot tell this run from other variants of its method",
-                                  stacklevel=2)
+            from livepose.core.provenance import result_inputs
+
+            try:
+                node = OmegaConf.load(hydra_cfg)
+                method = node.get("method")
+                if "method_config" in needs:
+                    run.metrics["method_config"] = OmegaConf.to_container(method, resolve=False) if method is not None else None
+                if "fingerprint_inputs" in needs:
+                    run.metrics["fingerprint_inputs"] = result_inputs(OmegaConf.to_container(node, resolve=False))
+            except Exception as exc:  # noqa: BLE001 - the run stays readable; only its variant label is lost
+                warnings.warn(f"{hydra_cfg}: cannot read the run's method settings ({type(exc).__name__}: {exc}); "
+                              "`livepose report` cannot tell this run from other variants of its method",
+                              stacklevel=2)
         ck = metrics_path.parent / "checkpoints.csv"
         if ck.is_file():
             run.checkpoints = read_checkpoints(ck)

@@ -1,4 +1,9 @@
-"""The paper's Table 1 from run metrics: one row per (method, strategy), best per method in bold."""
+"""The paper's Table 1 from run metrics: one row per (method, strategy, config variant), best per method in bold.
+
+Rows never average what differs: runs whose result-shaping config values differ (from
+metrics.json's ``fingerprint_inputs``) are rows of their own, labelled with what differs;
+only scenes are averaged, and a scene with null metrics is counted, never dropped silently.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,8 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from livepose.core.evaluation.metrics import METRIC_KEYS
 
-__all__ = ["COLUMNS", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records"]
+__all__ = ["COLUMNS", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records", "variant_labels", "run_inputs",
+           "scenes_cell"]
 
 #: (header, key, better) of the Table 1 columns; better is "min", "max" or None (not ranked)
 COLUMNS: tuple[tuple[str, str, Optional[str]], ...] = (
@@ -57,6 +63,11 @@ def _strategy_order(name: str) -> tuple[int, str]:
 
 #: method settings that do not change what a run computes (not a variant of its own)
 IGNORED_METHOD_KEYS = ("threads", "train")
+#: config keys that may differ between scenes without making another row (the scene is averaged
+#: over); they split a row only when they differ between runs of one scene
+SCENE_KEY_PREFIXES = ("dataset.", "posestream.file", "n_frames")
+#: keys that are columns of their own (method, strategy), never part of a row's label
+COLUMN_KEYS = ("method.name", "strategy.name")
 
 
 def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -72,43 +83,84 @@ def _short(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return str(value).lower() if value is not None else "null"
     text = str(value)
+    if text.startswith("sha256:"):
+        return text[:19]
     return text.rsplit("/", 1)[-1] if "/" in text else text
 
 
-def variant_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
-    """Per run, the method settings that tell it from the other runs of its method ('' if none).
+def run_inputs(run: Mapping[str, Any]) -> dict[str, Any]:
+    """The flattened config values of one run that shape its result.
 
-    Runs of one method whose ``method_config`` (metrics.json) differ, e.g. other weights
-    or ``exact_site_removal=false``, are different rows of the table, labelled with the
-    settings that differ (``IGNORED_METHOD_KEYS`` aside). Runs without a method_config
-    count as one variant of their own.
+    ``fingerprint_inputs`` (metrics.json of this livepose version), else what older
+    metrics.json files hold: ``method_config`` (as ``method.*``, threads and training
+    settings left out) and ``filter`` (``filter.*``).
     """
-    flat = []
-    for run in runs:
-        cfg = run.get("method_config")
-        f = _flatten({k: v for k, v in cfg.items() if k not in IGNORED_METHOD_KEYS}) if isinstance(cfg, Mapping) else {}
-        flat.append(f)
-    labels = [""] * len(runs)
+    inputs = run.get("fingerprint_inputs")
+    if isinstance(inputs, Mapping):
+        return {str(k): v for k, v in inputs.items()}
+    out: dict[str, Any] = {}
+    cfg = run.get("method_config")
+    if isinstance(cfg, Mapping):
+        out.update({f"method.{k}": v for k, v in _flatten({k: v for k, v in cfg.items() if k not in IGNORED_METHOD_KEYS}).items()})
+    filt = run.get("filter")
+    if isinstance(filt, Mapping):
+        out.update({f"filter.{k}": v for k, v in _flatten(filt).items()})
+    return out
+
+
+def _is_scene_key(key: str) -> bool:
+    return key.startswith(SCENE_KEY_PREFIXES)
+
+
+def variant_labels(runs: Sequence[dict[str, Any]]) -> list[str]:
+    """Per run, the config values that tell it from the other runs ('' if none).
+
+    A key is in the label when its value differs between runs: method settings between
+    runs of one method (written without the ``method.`` prefix, e.g. other weights or
+    ``exact_site_removal=false``), every other result-shaping key (filter, eval, pose
+    stream, seed, max_frames ...) between any two runs, and the scene's own keys
+    (:data:`SCENE_KEY_PREFIXES`) between runs of one scene. Runs whose labels differ are
+    rows of their own in :func:`aggregate_rows`, never averaged together.
+    """
+    flat = [{k: v for k, v in run_inputs(run).items() if k not in COLUMN_KEYS} for run in runs]
+    missing = object()
+
+    def differs(idx: list[int], key: str) -> bool:
+        return len({repr(flat[i].get(key, missing)) for i in idx}) > 1
+
     by_method: dict[str, list[int]] = {}
+    by_scene: dict[tuple[str, str], list[int]] = {}
     for i, run in enumerate(runs):
         by_method.setdefault(str(run.get("method", "?")), []).append(i)
-    missing = object()
+        by_scene.setdefault((str(run.get("dataset", "")), str(run.get("scene", ""))), []).append(i)
+    everyone = list(range(len(runs)))
+    all_keys = sorted({k for f in flat for k in f})
+    general = [k for k in all_keys if not k.startswith("method.") and not _is_scene_key(k) and differs(everyone, k)]
+    scene_keys = [k for k in all_keys if _is_scene_key(k) and any(differs(idx, k) for idx in by_scene.values())]
+    labels = [""] * len(runs)
     for idx in by_method.values():
-        keys = sorted({k for i in idx for k in flat[i]})
-        differ = [k for k in keys if len({repr(flat[i].get(k, missing)) for i in idx}) > 1]
+        method_keys = [k for k in all_keys if k.startswith("method.") and differs(idx, k)]
         for i in idx:
-            labels[i] = ", ".join(f"{k}={_short(flat[i][k])}" for k in differ if k in flat[i])
+            parts = [f"{k[len('method.'):]}={_short(flat[i][k])}" for k in method_keys if k in flat[i]]
+            parts += [f"{k}={_short(flat[i][k])}" for k in (*general, *scene_keys) if k in flat[i]]
+            labels[i] = ", ".join(parts)
     return labels
+
+
+def _scene_name(dataset: str, scene: str) -> str:
+    return f"{dataset}:{scene}" if dataset else scene
 
 
 def aggregate_rows(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (method, integration, strategy, variant): the mean over scenes of each metric.
 
     Runs of the same (dataset, scene) are averaged first, so a scene run twice does not
-    weigh double. Runs of one method with other method settings (:func:`variant_labels`)
-    are rows of their own, never averaged together. Rows keep the order methods first
-    appear in; strategies follow :data:`STRATEGY_LABELS`. Each row also has ``variant``,
-    ``n_scenes``, ``n_runs`` and ``scenes``.
+    weigh double. Runs whose config differs (:func:`variant_labels`) are rows of their own,
+    never averaged together. A scene with null metrics (an unscored run) is not averaged
+    but counted: ``n_scenes`` is every scene of the row, ``n_scored_scenes`` those with an
+    F-score, ``unscored_scenes`` names the others. Rows keep the order methods first appear
+    in; strategies follow :data:`STRATEGY_LABELS`. Each row also has ``variant``, ``n_runs``
+    and ``scenes``.
     """
     groups: "OrderedDict[tuple[str, str, str, str], OrderedDict[tuple[str, str], list[dict]]]" = OrderedDict()
     for run, variant in zip(runs, variant_labels(runs)):
@@ -122,11 +174,25 @@ def aggregate_rows(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"method": key[0], "integration": key[1], "strategy": key[2], "variant": key[3]}
         for k in AVERAGED_KEYS:
             row[k] = _mean(_mean(r.get(k) for r in scene_runs) for scene_runs in per_scene.values())
+        unscored = [_scene_name(*scene) for scene, scene_runs in per_scene.items()
+                    if _mean(r.get("fscore") for r in scene_runs) is None]
+        null_runs = sum(_number(r.get("fscore")) is None for scene_runs in per_scene.values() for r in scene_runs)
         row["n_scenes"] = len(per_scene)
+        row["n_scored_scenes"] = len(per_scene) - len(unscored)
+        row["unscored_scenes"] = ";".join(unscored)
+        row["n_unscored_runs"] = null_runs
         row["n_runs"] = sum(len(v) for v in per_scene.values())
-        row["scenes"] = ";".join(f"{d}:{s}" if d else s for d, s in per_scene)
+        row["scenes"] = ";".join(_scene_name(d, s) for d, s in per_scene)
         out.append(row)
     return out
+
+
+def scenes_cell(row: Mapping[str, Any]) -> str:
+    """``2``, or ``1 of 2`` when a scene of the row has null metrics (not averaged)."""
+    n, scored = row.get("n_scenes"), row.get("n_scored_scenes", row.get("n_scenes"))
+    if n is None:
+        return ""
+    return str(n) if scored == n else f"{scored} of {n}"
 
 
 def _cell(key: str, value: Any, variant: str = "") -> str:
@@ -143,11 +209,17 @@ def _cell(key: str, value: Any, variant: str = "") -> str:
     return f"{v:.3f}"
 
 
+def _columns(rows: Sequence[dict[str, Any]]) -> tuple[tuple[str, str, Optional[str]], ...]:
+    """:data:`COLUMNS`, plus "Scenes" when the rows are means over scenes (:func:`aggregate_rows`)."""
+    return (*COLUMNS, ("Scenes", "n_scenes", None)) if any("n_scenes" in r for r in rows) else COLUMNS
+
+
 def table_records(rows: Sequence[dict[str, Any]]) -> list[list[str]]:
     """The table as strings (header first), without markdown or bold (for table.csv)."""
-    out = [[h for h, _, _ in COLUMNS]]
+    columns = _columns(rows)
+    out = [[h for h, _, _ in columns]]
     for r in rows:
-        out.append([_cell(k, r.get(k), str(r.get("variant") or "")) for _, k, _ in COLUMNS])
+        out.append([scenes_cell(r) if k == "n_scenes" else _cell(k, r.get(k), str(r.get("variant") or "")) for _, k, _ in columns])
     return out
 
 
@@ -175,14 +247,16 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
             vals = [v for v in (_number(r.get(key)) for r in group) if v is not None]
             if vals:
                 best[(method, key)] = min(vals) if better == "min" else max(vals)
-    lines = ["| " + " | ".join(h for h, _, _ in COLUMNS) + " |"]
-    lines.append("|" + "|".join(":--" if better is None and not key.startswith("latency") else "--:" for _, key, better in COLUMNS) + "|")
+    columns = _columns(rows)
+    lines = ["| " + " | ".join(h for h, _, _ in columns) + " |"]
+    lines.append("|" + "|".join(":--" if better is None and not key.startswith(("latency", "n_scenes")) else "--:"
+                                for _, key, better in columns) + "|")
     previous = None
     for r in ordered:
         method = str(r.get("method", "?"))
         cells = []
-        for _, key, better in COLUMNS:
-            text = _cell(key, r.get(key), str(r.get("variant") or ""))
+        for _, key, better in columns:
+            text = scenes_cell(r) if key == "n_scenes" else _cell(key, r.get(key), str(r.get("variant") or ""))
             if key in ("method", "integration") and method == previous:
                 text = ""
             b = best.get((method, key))
