@@ -13,10 +13,12 @@ defaults:
 
 seed: 0
 max_frames: null                # stop after this many frames (quick looks); null = whole sequence
-device: cpu                     # cpu | cuda (when the method supports it)
+device: cpu                     # cpu (cuda | cuda:N are refused: no method runs on a GPU yet)
 save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory
-resume: null                    # path of a session checkpoint to resume from
+resume: null                    # path of a session checkpoint (or its run folder) to resume from
 checkpoint_every: 0             # save a session checkpoint every N time steps (0 = never)
+overwrite: false                # a folder that already holds a run: true replaces it (atomically, when the new one is
+                                # done); false skips a finished run of the same config (fingerprint) and refuses others
 align_gravity: auto             # true: rotate the scene (GT and every pose estimate) so its "up" is +z | false | auto:
                                 # only for z-up methods (atlas: trained on z-up rooms, MethodSpec.z_up) and scenes whose up
                                 # is > 10 deg off +z (the hololens sample is y-up). docs/data.md

@@ -453,9 +453,8 @@ def _save_run_checkpoint(path: Path, session: OnlineSession, evaluator: Any, eve
     write_state(path, state, kind="run")
 
 
-def _load_run_checkpoint(path: Path, setup: _Setup, evaluator: Any, resume: Any) -> tuple[list, list, int, float]:
-    """Restore session and evaluator from ``path``; (events, rows, next t, wall seconds so far)."""
-    from livepose.core.provenance import describe_differences, differing_keys
+def _read_run_checkpoint(path: Path) -> dict[str, Any]:
+    """The run checkpoint at ``path``, its structure checked (read before any data is opened)."""
     from livepose.core.statefile import read_state
 
     saved = read_state(path, kind="run", what="run checkpoint")
@@ -466,6 +465,13 @@ def _load_run_checkpoint(path: Path, setup: _Setup, evaluator: Any, resume: Any)
         raise DataFormatError(f"{path}: the run checkpoint lacks {missing}")
     if not isinstance(saved["inputs"], dict):
         raise DataFormatError(f"{path}: the run checkpoint's 'inputs' must be a mapping")
+    return saved
+
+
+def _load_run_checkpoint(saved: dict[str, Any], path: Path, setup: _Setup, evaluator: Any, resume: Any) -> tuple[list, list, int, float]:
+    """Restore session and evaluator from a read checkpoint; (events, rows, next t, wall seconds so far)."""
+    from livepose.core.provenance import describe_differences, differing_keys
+
     diff = differing_keys(saved["inputs"], setup.inputs)
     if diff:
         raise ConfigError(
@@ -523,6 +529,7 @@ def run_online(
     resume_path = _resume_path(settings.resume) if settings.resume else None  # fail before any data is read
     _check_nodes(cfg)
     state = folder.precheck(settings, resume_path)
+    saved = _read_run_checkpoint(resume_path) if resume_path is not None else None
     _seed_everything(settings.seed)
     setup = _setup(cfg, settings)
     if state == "finished" and not settings.overwrite:
@@ -536,7 +543,7 @@ def run_online(
     rows: list[dict[str, Any]] = []
     start_t, wall_before = 0, 0.0
     if resume_path is not None:
-        events, rows, start_t, wall_before = _load_run_checkpoint(resume_path, setup, evaluator, settings.resume)
+        events, rows, start_t, wall_before = _load_run_checkpoint(saved, resume_path, setup, evaluator, settings.resume)
         log.info("resumed %s at time step %d", resume_path, start_t)
     runlog = _RunLog(work, events, rows)
     ctx = RunContext(cfg=cfg, out_dir=folder.path, dataset=setup.dataset, session=setup.session, evaluator=evaluator,

@@ -35,8 +35,6 @@ STATE_FORMAT = "livepose-state-1"
 _TREE = "__tree__"
 _TAGS = ("$dict", "$tuple", "$float", "$ndarray", "$npscalar", "$tensor")
 _MAX_HEADER = 100_000_000  # the safetensors library's own limit on its JSON header
-#: what old pickled checkpoints start with: a torch.save zip archive, or a raw pickle (protocol >= 2)
-_PICKLE_MAGIC = (b"PK\x03\x04", b"\x80")
 
 PathLike = Union[str, os.PathLike]
 
@@ -50,10 +48,13 @@ def encode_state(state: Any, what: str = "state") -> tuple[Any, dict[str, np.nda
 
     def add(arr: np.ndarray) -> str:
         name = f"a{len(arrays)}"
-        arrays[name] = np.ascontiguousarray(arr)
+        arrays[name] = arr if arr.flags["C_CONTIGUOUS"] else np.copy(arr, order="C")  # keeps 0-d arrays 0-d
         return name
 
     def enc(obj: Any, where: str) -> Any:
+        if isinstance(obj, np.generic):  # before float: np.float64 is a float subclass
+            _check_dtype(obj.dtype, where)
+            return {"$npscalar": add(np.asarray(obj))}
         if obj is None or isinstance(obj, (bool, str)):
             return obj
         if isinstance(obj, int):
@@ -63,9 +64,6 @@ def encode_state(state: Any, what: str = "state") -> tuple[Any, dict[str, np.nda
         if isinstance(obj, np.ndarray):
             _check_dtype(obj.dtype, where)
             return {"$ndarray": add(obj)}
-        if isinstance(obj, np.generic):
-            _check_dtype(obj.dtype, where)
-            return {"$npscalar": add(np.asarray(obj))}
         if _is_tensor(obj):
             return _encode_tensor(obj, where, add)
         if isinstance(obj, (list, tuple)):
@@ -237,17 +235,18 @@ def read_state(path: PathLike, kind: str, what: str = "checkpoint") -> Any:
     try:
         size = path.stat().st_size
         with path.open("rb") as fh:
-            head = fh.read(8)
+            head = fh.read(9)
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
-    if head.startswith(_PICKLE_MAGIC):
+    n_header = int.from_bytes(head[:8], "little") if len(head) == 9 else -1
+    looks_safetensors = 2 <= n_header <= min(_MAX_HEADER, size - 8) and head[8:9] == b"{"
+    if not looks_safetensors and (head.startswith(b"PK\x03\x04") or (head[:1] == b"\x80" and head[1:2] in b"\x02\x03\x04\x05")):
         raise DataFormatError(
             f"{path}: a pickled {what} (the format livepose wrote before version 0.2). It is not read, because "
             "loading a pickle can run arbitrary code; delete it and start afresh (a run: overwrite=true; training: "
             "a new out_dir), or convert it with a trusted older livepose"
         )
-    n_header = int.from_bytes(head, "little") if len(head) == 8 else -1
-    if n_header <= 1 or n_header > min(_MAX_HEADER, size - 8):
+    if not looks_safetensors:
         raise DataFormatError(f"{path}: not a livepose {what} (expected a {STATE_FORMAT} safetensors file)")
     try:
         with safe_open(str(path), framework="numpy") as f:
