@@ -185,3 +185,49 @@ def test_old_run_variant_comes_from_hydras_copy_and_an_unreadable_copy_is_named(
     with pytest.warns(UserWarning, match=r"\.hydra.config\.yaml: cannot read the run's method settings"):
         got = RunDir.read(run / "metrics.json")
     assert "method_config" not in got.metrics and got.metrics["fscore"] == STRATS["deintegrate"][5]
+
+
+def _swept(strategy: str, scene: str, threshold: float, fscore, **extra) -> dict:
+    inputs = {"dataset.name": "synthetic", "dataset.scene": scene, "filter.update_threshold_m": threshold,
+              "filter.bundle_size": 9, "method.name": "rgbd", "method.voxel_size": 0.04, "strategy.name": strategy,
+              "seed": 0, "n_frames": 40}
+    return {**BASE, "dataset": "synthetic", "strategy": strategy, "scene": scene, "fscore": fscore, "acc": fscore,
+            "fingerprint_inputs": {**inputs, **extra}}
+
+
+def test_a_sweep_never_averages_two_settings_and_counts_null_scenes(tmp_path):
+    """Item 8: filter.update_threshold_m=0.3,0.45 over two scenes gives two labelled rows per strategy."""
+    runs = [_swept(s, scene, th, f) for s in ("no_updates", "deintegrate") for scene, th, f in
+            (("room0", 0.3, 0.5), ("room0", 0.45, 0.7), ("room1", 0.3, 0.6), ("room1", 0.45, None))]
+    rows = aggregate_rows(runs)
+    got = {(r["strategy"], r["variant"]): (r["fscore"], r["n_scenes"], r["n_scored_scenes"], r["unscored_scenes"]) for r in rows}
+    assert got == {
+        ("no_updates", "filter.update_threshold_m=0.3"): (pytest.approx(0.55), 2, 2, ""),
+        ("no_updates", "filter.update_threshold_m=0.45"): (pytest.approx(0.7), 2, 1, "synthetic:room1"),
+        ("deintegrate", "filter.update_threshold_m=0.3"): (pytest.approx(0.55), 2, 2, ""),
+        ("deintegrate", "filter.update_threshold_m=0.45"): (pytest.approx(0.7), 2, 1, "synthetic:room1"),
+    }
+    table = format_table(rows)
+    assert "De-integration [filter.update_threshold_m=0.45]" in table and "| 1 of 2 |" in table and "| 2 |" in table
+    # keys that only tell scenes apart (dataset.*, n_frames) never split a row; a seed sweep does
+    seeds = [_swept("deintegrate", scene, 0.45, 0.5, seed=seed, n_frames=40 + i)
+             for i, scene in enumerate(("room0", "room1")) for seed in (0, 1)]
+    assert sorted(r["variant"] for r in aggregate_rows(seeds)) == ["seed=0", "seed=1"]
+    # a scene key that differs within one scene does split (two image sizes of room0)
+    sizes = [_swept("deintegrate", "room0", 0.45, 0.5, **{"dataset.height": h}) for h in (120, 240)]
+    assert sorted(r["variant"] for r in aggregate_rows(sizes)) == ["dataset.height=120", "dataset.height=240"]
+
+
+def test_the_report_names_null_scenes_under_the_table(tmp_path):
+    for scene, fscore in (("room0", 0.6), ("room1", None)):
+        d = tmp_path / "runs" / scene
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps(_swept("deintegrate", scene, 0.45, fscore)))
+    assert cli(["report", str(tmp_path / "runs")]) == 0
+    md = (tmp_path / "runs" / "table.md").read_text()
+    assert "| 1 of 2 |" in md and "means over the scenes of each row" in md
+    assert "Null metrics (nothing was scored; not averaged, counted in Scenes): rgbd De-integration: 1 run(s) unscored " \
+           "(scenes not averaged: synthetic:room1)" in md
+    with (tmp_path / "runs" / "table.csv").open() as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert (row["n_scenes"], row["n_scored_scenes"], row["unscored_scenes"], row["fscore"]) == ("2", "1", "synthetic:room1", "0.6")

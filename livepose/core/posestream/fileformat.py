@@ -104,6 +104,8 @@ def _parse_chunk(path: Path, raw: bytes, first_lineno: int) -> tuple[np.ndarray,
     counts = _tokens_per_line(buf)
     bad = np.flatnonzero((counts != 0) & (counts != N_FIELDS))
     text = raw.decode("utf-8", errors="replace")
+    if not counts.any():  # only blank and comment lines
+        return np.zeros((0, N_FIELDS)), np.zeros(0, dtype=np.int64)
     if bad.size:
         k = int(bad[0])
         return_line = text.split("\n")[k]
