@@ -308,3 +308,17 @@ def test_callbacks_see_every_step_checkpoint_and_the_poses_of_each_update(tmp_pa
     checkpoints = [c for c in rec.calls if c[0] == "checkpoint"]
     assert len(checkpoints) == m["n_checkpoints"] and rec.calls[-1] == ("end", m["n_checkpoints"])
     assert any("update" in c[2] for c in rec.calls if c[0] == "step")  # the update branch of on_step ran
+
+
+def test_a_refused_attempt_leaves_the_folders_hydra_config_describing_its_result(tmp_path, capsys):
+    """Hydra rewrites .hydra/ before every attempt; livepose puts the finished run's copy back."""
+    from omegaconf import OmegaConf
+
+    out = tmp_path / "run"
+    assert cli.main(["run", *TINY, f"hydra.run.dir={out}"]) == 0
+    assert cli.main(["run", *TINY, "filter.update_threshold_m=0.3", f"hydra.run.dir={out}"]) == 1
+    assert "other settings for ['filter.update_threshold_m']" in capsys.readouterr().err
+    assert OmegaConf.load(out / ".hydra" / "config.yaml").filter.update_threshold_m == 0.45
+    assert cli.main(["run", *TINY, "filter.update_threshold_m=0.3", "overwrite=true", f"hydra.run.dir={out}"]) == 0
+    assert OmegaConf.load(out / ".hydra" / "config.yaml").filter.update_threshold_m == 0.3
+    assert json.loads((out / "metrics.json").read_text())["fingerprint_inputs"]["filter.update_threshold_m"] == 0.3

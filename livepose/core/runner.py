@@ -56,6 +56,10 @@ MESH_FILES = ("mesh_final.ply", "gt_final.ply")
 RESULT_FILES = (EVENTS_FILE, CHECKPOINTS_FILE, CHECKPOINT_FILE, *MESH_FILES, METRICS_FILE)
 #: where ``overwrite=true`` builds the new result before it replaces the old one
 STAGING_DIR = ".livepose-staging"
+#: hydra writes .hydra/{config,hydra,overrides}.yaml before every attempt, refused ones too; the
+#: copy of the attempt that wrote the folder's run is kept here and put back after a refusal or skip
+HYDRA_COPY = Path(".hydra") / "livepose-run"
+_HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")
 METRIC_KEYS = ("acc", "comp", "chamfer", "prec", "recall", "fscore")
 CONFIG_GROUPS = ("dataset", "posestream", "method", "strategy", "filter", "eval")
 _RESUME_FORMAT = "livepose-run-2"
@@ -158,6 +162,7 @@ class RunFolder:
         state = self.state()
         own_checkpoint = resume_path is not None and resume_path.parent.resolve() == self.path.resolve()
         if state == "unfinished" and not (settings.overwrite or own_checkpoint):
+            self.restore_hydra()
             raise ConfigError(
                 f"{self.path}: holds an unfinished run (run files but no metrics.json). Continue it with "
                 f"resume={self.path} (it needs a {CHECKPOINT_FILE}: checkpoint_every > 0), replace it with "
@@ -185,7 +190,27 @@ class RunFolder:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)  # a crashed overwrite's partial result
         self.staged = settings.overwrite and state != "fresh"
-        return ensure_dir(self.work_dir)
+        work = ensure_dir(self.work_dir)
+        self._copy_hydra(self.path / ".hydra", (staging / ".hydra") if self.staged else (self.path / HYDRA_COPY))
+        return work
+
+    @staticmethod
+    def _copy_hydra(src: Path, dst: Path) -> None:
+        files = [src / name for name in _HYDRA_FILES if (src / name).is_file()]
+        if not files:
+            return
+        try:
+            dst.mkdir(parents=True, exist_ok=True)
+            for f in files:
+                shutil.copy2(f, dst / f.name)
+        except OSError as exc:
+            raise output_error(dst, exc, "keep a copy of hydra's config files") from None
+
+    def restore_hydra(self) -> None:
+        """Put back the .hydra files of the run this folder holds (hydra rewrote them for the refused attempt)."""
+        copy = self.path / HYDRA_COPY
+        if copy.is_dir():
+            self._copy_hydra(copy, self.path / ".hydra")
 
     def commit(self) -> None:
         """Move a staged result into place: old metrics.json first, the new one last."""
@@ -200,6 +225,9 @@ class RunFolder:
                     os.replace(src / name, self.path / name)
                 elif name != METRICS_FILE:
                     (self.path / name).unlink(missing_ok=True)  # the old run's, not written by this one
+            if (src / ".hydra").is_dir():
+                shutil.rmtree(self.path / HYDRA_COPY, ignore_errors=True)
+                self._copy_hydra(src / ".hydra", self.path / HYDRA_COPY)
         except OSError as exc:
             raise output_error(self.path, exc, "move the new result into place") from None
         shutil.rmtree(src, ignore_errors=True)
@@ -665,6 +693,7 @@ def _skip_or_refuse(folder: RunFolder, setup: _Setup) -> dict[str, Any]:
     """A finished run in the folder: skip when it is this configuration's, else refuse."""
     from livepose.core.provenance import describe_differences, differing_keys
 
+    folder.restore_hydra()  # whatever happens below, the folder's .hydra describes the run it holds
     old = folder.finished_metrics()
     if old is None:
         raise ConfigError(f"{folder.path / METRICS_FILE}: the folder holds a run whose metrics.json cannot be read; "

@@ -24,6 +24,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Sequence
 
+from livepose.core.atomic import ensure_dir, replacing, write_text
 from livepose.core.evaluation.rundir import RunDir, find_runs
 from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table, variant_labels
 
@@ -32,7 +33,7 @@ CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
-    with path.open("w", newline="") as fh:
+    with replacing(path) as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(CSV_COLUMNS)
         for r in rows:
@@ -86,7 +87,8 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
         else:
             ax.text(0.5, 0.5, "no checkpoints.csv with F-scores", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return n_lines
 
@@ -121,11 +123,11 @@ def main(argv: list[str]) -> int:
     out = Path(args.out) if args.out else Path(args.dirs[0])
     if out.is_file():
         out = out.parent
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out)
     rows = aggregate_rows([r.metrics for r in runs])
     table = format_table(rows)
     note = table_note(rows, len(runs))
-    (out / "table.md").write_text(f"{table}\n\n{note}\n")
+    write_text(out / "table.md", f"{table}\n\n{note}\n")
     write_csv(rows, out / "table.csv")
     n_lines = plot_fscore_over_time(runs, out / "fscore_over_time.png")
     print(table)
