@@ -268,3 +268,11 @@ def test_eval_mesh_refuses_non_finite_options_and_an_empty_ground_truth(tmp_path
     assert "holds no vertices, so there is nothing to score against" in capsys.readouterr().err
     assert cli.main(["eval-mesh", str(empty), str(box)]) == 0  # an empty prediction is scored (F 0)
     assert '"fscore": 0.0' in capsys.readouterr().out
+
+
+def test_an_output_folder_that_cannot_be_created_is_named(tmp_path, capsys):
+    """Hydra creates the run folder before livepose runs: its failure is an error naming the path too."""
+    (tmp_path / "a_file").write_text("in the way")
+    assert cli.main(["run", "dataset.n_frames=10", f"hydra.run.dir={tmp_path / 'a_file' / 'run'}"]) == 1
+    err = capsys.readouterr().err
+    assert "a_file/run" in err and "Not a directory" in err and "Traceback" not in err

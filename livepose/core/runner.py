@@ -496,8 +496,8 @@ def _read_run_checkpoint(path: Path) -> dict[str, Any]:
     return saved
 
 
-def _load_run_checkpoint(saved: dict[str, Any], path: Path, setup: _Setup, evaluator: Any, resume: Any) -> tuple[list, list, int, float]:
-    """Restore session and evaluator from a read checkpoint; (events, rows, next t, wall seconds so far)."""
+def _check_resume_inputs(saved: dict[str, Any], setup: _Setup, resume: Any) -> None:
+    """The checkpoint must come from a run of this configuration (every differing key listed)."""
     from livepose.core.provenance import describe_differences, differing_keys
 
     diff = differing_keys(saved["inputs"], setup.inputs)
@@ -506,6 +506,10 @@ def _load_run_checkpoint(saved: dict[str, Any], path: Path, setup: _Setup, evalu
             f"resume={resume}: the checkpoint was written by a run with other settings for {diff}: "
             + describe_differences(saved["inputs"], setup.inputs)
         )
+
+
+def _load_run_checkpoint(saved: dict[str, Any], path: Path, setup: _Setup, evaluator: Any) -> tuple[list, list, int, float]:
+    """Restore session and evaluator from a read checkpoint; (events, rows, next t, wall seconds so far)."""
     setup.session.load_state_dict(saved["session"], source=str(path))
     if evaluator is not None:
         if not isinstance(saved["evaluator"], dict):
@@ -562,6 +566,12 @@ def run_online(
     setup = _setup(cfg, settings)
     if state == "finished" and not settings.overwrite:
         return _skip_or_refuse(folder, setup)
+    if saved is not None:
+        try:
+            _check_resume_inputs(saved, setup, settings.resume)
+        except ConfigError:
+            folder.restore_hydra()
+            raise
     work = folder.begin(state, settings)
 
     if settings.warmup:
@@ -571,7 +581,7 @@ def run_online(
     rows: list[dict[str, Any]] = []
     start_t, wall_before = 0, 0.0
     if resume_path is not None:
-        events, rows, start_t, wall_before = _load_run_checkpoint(saved, resume_path, setup, evaluator, settings.resume)
+        events, rows, start_t, wall_before = _load_run_checkpoint(saved, resume_path, setup, evaluator)
         log.info("resumed %s at time step %d", resume_path, start_t)
     runlog = _RunLog(work, events, rows)
     ctx = RunContext(cfg=cfg, out_dir=folder.path, dataset=setup.dataset, session=setup.session, evaluator=evaluator,
