@@ -34,11 +34,14 @@ JUNK = ["x", "1..2", "--1", "1e", "e5", "1,5x", "one", "+-3", ".", "1#", "0x", "
 ENDINGS = ["\n", "\r\n", "\r"]
 
 
-@st.composite
-def rotations(draw) -> np.ndarray:
-    q = np.array(draw(st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4)))
-    if np.linalg.norm(q) < 0.1:
-        q = np.array([0.0, 0.0, 0.0, 1.0])
+def _rng(draw) -> np.random.Generator:
+    """The numbers of one file come from a seeded generator: hypothesis draws the structure
+    (line kinds, mutations, endings), numpy the values, which keeps each example cheap."""
+    return np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.standard_normal(4)
     x, y, z, w = q / np.linalg.norm(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -70,6 +73,7 @@ STREAM_MUTATIONS = ("drop", "extra", "junk", "neg_index", "frac_index", "nan_ind
 def stream_files(draw) -> tuple[str, bool, list]:
     """(file text, must be refused, the valid rows (issued, frame, 4x4 pose) in file order)."""
     lines, rows, broken = [], [], False
+    rng = _rng(draw)
     for _ in range(draw(st.integers(0, 10))):
         what = draw(st.sampled_from(["valid"] * 6 + ["comment", "blank", "broken"]))
         if what == "comment":
@@ -81,8 +85,8 @@ def stream_files(draw) -> tuple[str, bool, list]:
         issued = draw(st.integers(0, 60))
         frame = draw(st.integers(0, issued))
         pose = np.eye(4)
-        pose[:3, :3] = draw(rotations())
-        pose[:3, 3] = draw(st.tuples(*[st.floats(-100, 100, allow_nan=False)] * 3))
+        pose[:3, :3] = _rotation(rng)
+        pose[:3, 3] = rng.uniform(-100, 100, 3) * rng.choice([1e-9, 1e-3, 1.0])
         lost = what == "valid" and draw(st.integers(0, 9)) == 0
         if lost:
             pose[:3, :] = np.nan
@@ -185,12 +189,13 @@ POSE_MUTATIONS = ("drop", "extra", "junk", "last_row", "scale", "shear", "reflec
 def _pose_text(draw, n: int, allow_lost: bool, comma_ok: bool) -> tuple[list[str], list[np.ndarray], str | None]:
     """n pose lines (16 or 12 numbers), maybe one broken; (lines, poses, the mutation or None)."""
     poses, lines = [], []
+    rng = _rng(draw)
     how = draw(st.sampled_from([None] * 3 + list(POSE_MUTATIONS)))
     bad = draw(st.integers(0, n - 1))
     for i in range(n):
         pose = np.eye(4)
-        pose[:3, :3] = draw(rotations())
-        pose[:3, 3] = draw(st.tuples(*[st.floats(-50, 50, allow_nan=False)] * 3))
+        pose[:3, :3] = _rotation(rng)
+        pose[:3, 3] = rng.uniform(-50, 50, 3)
         if allow_lost and how is None and draw(st.integers(0, 5)) == 0:
             pose[:3, :] = np.nan if draw(st.booleans()) else -np.inf
         values = pose.reshape(-1) if draw(st.booleans()) else pose[:3, :].reshape(-1)
@@ -225,8 +230,9 @@ K_MUTATIONS = ("fx_zero", "fy_negative", "nan", "short", "last_row", "junk")
 
 
 def _k_text(draw) -> tuple[str, np.ndarray, str | None]:
-    fx, fy = draw(st.floats(1, 2000)), draw(st.floats(1, 2000))
-    K = np.array([[fx, 0.0, draw(st.floats(0, 10))], [0.0, fy, draw(st.floats(0, 10))], [0.0, 0.0, 1.0]])
+    rng = _rng(draw)
+    fx, fy = rng.uniform(1, 2000, 2)
+    K = np.array([[fx, 0.0, rng.uniform(0, 10)], [0.0, fy, rng.uniform(0, 10)], [0.0, 0.0, 1.0]])
     how = draw(st.sampled_from([None] * 2 + list(K_MUTATIONS)))
     tokens = [_num(v) for v in K.reshape(-1)]
     if how == "fx_zero":
@@ -287,10 +293,11 @@ def test_fuzz_the_tum_reader(tum_root, data):
     rgb = ["# timestamp filename", *(f"{t:.6f} rgb/{t:.6f}.png" for t in stamps)]
     depth = [f"{t:.6f}, depth/{t:.6f}.png" if draw(st.booleans()) else f"{t:.6f} depth/{t:.6f}.png" for t in stamps]
     gt = ["# timestamp tx ty tz qx qy qz qw"]
+    rng = _rng(draw)
     for k in range(2 * N_IMAGES + 2):
-        q = np.array(draw(st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4)))
-        q = q / np.linalg.norm(q) if np.linalg.norm(q) > 0.1 else np.array([0, 0, 0, 1.0])
-        t = draw(st.tuples(*[st.floats(-5, 5, allow_nan=False)] * 3))
+        q = rng.standard_normal(4)
+        q = q / np.linalg.norm(q)
+        t = rng.uniform(-5, 5, 3)
         gt.append(" ".join([f"{99.99 + k / 60:.4f}", *map(_num, t), *map(_num, q)]))
     line = draw(st.integers(1, len(gt) - 1))
     if how == "gt_norm":
