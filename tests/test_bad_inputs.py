@@ -22,6 +22,7 @@ from test_datasets_dvmvs import make_dvmvs
 from test_datasets_formats import make_scannet, make_sevenscenes, make_tum
 
 GOOD = "0 0 1 0 0 0 0 1 0 0 0 0 1 0"
+TUM_K = {"fx": 10.0, "fy": 10.0, "cx": 7.5, "cy": 5.5}  # the fixtures' 16x12 images (TUM's defaults are for 640x480)
 LINES = [GOOD, "1 1 1 0 0 0.5 0 1 0 0 0 0 1 0", "2 0 1 0 0 0.1 0 1 0 0 0 0 1 0", "2 2 1 0 0 1 0 1 0 0 0 0 1 0"]
 
 
@@ -126,7 +127,7 @@ def test_a_colour_image_of_another_size_is_refused(tmp_path):
     root = make_tum(tmp_path / "t")
     rgb = sorted((root / "rgb").iterdir())[2]
     Image.fromarray(np.zeros((10, 10, 3), np.uint8)).save(rgb)
-    ds = open_dataset({"name": "tum", "root": str(root)})
+    ds = open_dataset({"name": "tum", "root": str(root), "fx": 10.0, "fy": 10.0, "cx": 7.5, "cy": 5.5})
     with pytest.raises(DataFormatError, match=rf"{rgb.name}: expected a 16x12 colour image like the first frame, got 10x10"):
         ds[2]
 
@@ -136,7 +137,7 @@ def test_decompression_bombs_and_truncated_images_are_refused(tmp_path, reader):
     make = {"dvmvs": make_dvmvs, "scannet": make_scannet, "sevenscenes": make_sevenscenes, "tum": make_tum}[reader]
     root = make(tmp_path / reader)
     depths = sorted(p for p in root.rglob("*.png") if "depth" in str(p.relative_to(root)))
-    ds = open_dataset({"name": reader, "root": str(root)})
+    ds = open_dataset({"name": reader, "root": str(root), **(TUM_K if reader == "tum" else {})})
     _png_header_only(depths[-1], 40_000, 40_000)  # 1.6 G pixels: PIL's bomb limit
     with pytest.raises(DataFormatError, match=rf"{depths[-1].name}: refused as 16-bit depth PNG: .*decompression bomb"):
         ds[len(ds) - 1]
@@ -185,12 +186,17 @@ def test_non_rigid_or_far_ground_truth_poses_are_refused(tmp_path):
         open_dataset({"name": "sevenscenes", "root": str(root)})
 
 
-def test_intrinsics_must_be_finite_and_positive(tmp_path):
-    root = make_dvmvs(tmp_path / "s")
-    for K in ("0 0 8\n0 10 6\n0 0 1\n", "10 0 inf\n0 10 6\n0 0 1\n"):
+def test_intrinsics_must_be_finite_positive_and_plausible_for_the_image(tmp_path):
+    root = make_dvmvs(tmp_path / "s")  # 16x12 images
+    for K, message in (("0 0 8\n0 10 6\n0 0 1\n", "expected a pinhole"), ("10 0 inf\n0 10 6\n0 0 1\n", "expected finite"),
+                       ("1e-6 0 8\n0 1e-6 6\n0 0 1\n", r"the intrinsics give a 180 x 180 degree field of view for the 16x12 images"),
+                       ("1e6 0 8\n0 1e6 6\n0 0 1\n", r"the intrinsics give a 0.000917 x 0.000688 degree field of view"),
+                       ("10 0 1e7\n0 10 6\n0 0 1\n", r"the principal point \(1e\+07, 6\) lies far outside the 16x12 images")):
         (root / "K.txt").write_text(K)
-        with pytest.raises(DataFormatError, match=r"K\.txt: expected"):
+        with pytest.raises(DataFormatError, match=r"K\.txt: " + message):
             open_dataset({"name": "dvmvs", "root": str(root)})
+    with pytest.raises(DataFormatError, match=r"principal point \(319.5, 239.5\) lies far outside the 16x12 images"):
+        open_dataset({"name": "tum", "root": str(make_tum(tmp_path / "t"))})  # TUM's 640x480 defaults on small images
 
 
 # ----------------------------------------------------------------------------- items 7, 9: commands

@@ -231,8 +231,8 @@ K_MUTATIONS = ("fx_zero", "fy_negative", "nan", "short", "last_row", "junk")
 
 def _k_text(draw) -> tuple[str, np.ndarray, str | None]:
     rng = _rng(draw)
-    fx, fy = rng.uniform(1, 2000, 2)
-    K = np.array([[fx, 0.0, rng.uniform(0, 10)], [0.0, fy, rng.uniform(0, 10)], [0.0, 0.0, 1.0]])
+    fx, fy = rng.uniform(0.5, 200, 2)  # fields of view of 2 to 160 degrees on the 6x4 images
+    K = np.array([[fx, 0.0, rng.uniform(0, 6)], [0.0, fy, rng.uniform(0, 4)], [0.0, 0.0, 1.0]])
     how = draw(st.sampled_from([None] * 2 + list(K_MUTATIONS)))
     tokens = [_num(v) for v in K.reshape(-1)]
     if how == "fx_zero":
@@ -325,7 +325,7 @@ def test_fuzz_the_tum_reader(tum_root, data):
     for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
         (tum_root / name).write_bytes((ending.join(lines) + ending).encode())
     try:
-        ds = open_dataset({"name": "tum", "root": str(tum_root)})
+        ds = open_dataset({"name": "tum", "root": str(tum_root), "fx": 5.0, "fy": 5.0, "cx": 3.0, "cy": 2.0})
         ds[len(ds) - 1]
     except CLEAR_ERRORS as exc:
         assert how is not None, f"valid files refused: {exc}"

@@ -279,7 +279,7 @@ def _tiny_dvmvs(root: Path, n: int = 8, size=(24, 32)) -> None:
     np.savetxt(root / "K.txt", K)
     poses = []
     for i in range(n):
-        Image.fromarray(np.full((h, w, 3), 40 + 20 * i, np.uint8)).save(root / "images" / f"{i:04d}.png")
+        Image.fromarray(np.full((h, w, 3), (40 + 20 * i) % 256, np.uint8)).save(root / "images" / f"{i:04d}.png")
         Image.fromarray(np.full((h, w), 1500, np.uint16)).save(root / "depth" / f"{i:04d}.png")
         p = np.eye(4)
         p[0, 3] = 0.05 * i

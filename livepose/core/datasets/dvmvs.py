@@ -20,6 +20,7 @@ from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_depth_scale,
     check_intrinsics,
+    check_intrinsics_for_size,
     image_size_of,
     read_depth_png,
     read_matrix,
@@ -72,6 +73,7 @@ class DVMVSDataset(PreloadedDataset):
         K_path = self.root / "K.txt"
         self._K_native = check_intrinsics(read_matrix(K_path, 3, 3, "3x3 camera intrinsics"), K_path)
         self._native_hw = image_size_of(self._images[0])
+        check_intrinsics_for_size(self._K_native, self._native_hw, K_path)
         self._hw = tuple(size) if size is not None else self._native_hw
         self._K = intrinsics_for_size(self._K_native, self._native_hw, self._hw)
 

@@ -102,6 +102,30 @@ def check_intrinsics(K: np.ndarray, path: Path) -> np.ndarray:
     return K
 
 
+#: the widest and narrowest field of view (degrees, per image axis) a pinhole K may give for its image
+FOV_RANGE_DEG = (1.0, 170.0)
+
+
+def check_intrinsics_for_size(K: np.ndarray, hw: tuple[int, int], path: Path) -> np.ndarray:
+    """K must be plausible for an image of ``hw`` (height, width) pixels.
+
+    The field of view along each axis, 2 atan(size / 2f), must lie in :data:`FOV_RANGE_DEG`,
+    and the principal point within the image extended by half its size on every side. A
+    focal length of 1e-6 px (a 180 degree view) or a principal point 10 km off the image is
+    a wrong file, not a camera.
+    """
+    h, w = hw
+    fov = [math.degrees(2 * math.atan(size / (2 * f))) for size, f in ((w, K[0, 0]), (h, K[1, 1]))]
+    lo, hi = FOV_RANGE_DEG
+    if not all(lo <= v <= hi for v in fov):
+        raise DataFormatError(f"{path}: the intrinsics give a {fov[0]:.3g} x {fov[1]:.3g} degree field of view for the "
+                              f"{w}x{h} images (fx {K[0, 0]:.4g}, fy {K[1, 1]:.4g} px); expected {lo:g} to {hi:g} degrees")
+    cx, cy = K[0, 2], K[1, 2]
+    if not (-w / 2 <= cx <= 1.5 * w and -h / 2 <= cy <= 1.5 * h):
+        raise DataFormatError(f"{path}: the principal point ({cx:.4g}, {cy:.4g}) lies far outside the {w}x{h} images")
+    return K
+
+
 def read_pose_lines(path: Path, n_expected: Optional[int], what: str, allow_nonfinite: bool = True) -> np.ndarray:
     """One row-major 4x4 (16 numbers) or 3x4 (12 numbers) camera-to-world per line.
 

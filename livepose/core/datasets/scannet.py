@@ -26,6 +26,7 @@ from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_depth_scale,
     check_intrinsics,
+    check_intrinsics_for_size,
     image_size_of,
     read_depth_png,
     read_matrix,
@@ -88,6 +89,8 @@ class ScanNetDataset(PreloadedDataset):
         K_depth = check_intrinsics(read_matrix(kd_path, 4, 4, "the 4x4 depth intrinsics"), kd_path)
         self._color_hw = image_size_of(self._colors[0])
         self._depth_hw = image_size_of(self._depths[0])
+        check_intrinsics_for_size(K_color, self._color_hw, kc_path)
+        check_intrinsics_for_size(K_depth, self._depth_hw, kd_path)
         self._hw = tuple(size) if size is not None else self._depth_hw
         if intrinsics_from == "color":
             self._K = intrinsics_for_size(K_color, self._color_hw, self._hw)

@@ -26,6 +26,7 @@ from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_depth_scale,
     check_intrinsics,
+    check_intrinsics_for_size,
     image_size_of,
     read_depth_png,
     read_matrix,
@@ -76,6 +77,7 @@ class SevenScenesDataset(PreloadedDataset):
         K = check_intrinsics(read_matrix(k_path, 3, 3, "3x3 camera intrinsics (camera-intrinsics.txt)"), k_path)
         self._depth_hw = image_size_of(self._depths[0])
         self._color_hw = image_size_of(self._colors[0])
+        check_intrinsics_for_size(K, self._depth_hw, k_path)
         self._hw = tuple(size) if size is not None else self._depth_hw
         self._K = intrinsics_for_size(K, self._depth_hw, self._hw)
 

@@ -28,6 +28,7 @@ from livepose.core.datasets.base import PreloadedDataset, intrinsics_for_size
 from livepose.core.datasets.io import (
     check_depth_scale,
     check_intrinsics,
+    check_intrinsics_for_size,
     image_size_of,
     read_depth_png,
     read_matrix,
@@ -164,6 +165,7 @@ class TUMDataset(PreloadedDataset):
         t_gt, trans, quat = read_groundtruth(self.root / "groundtruth.txt")
         self._poses = interpolate_poses(self._stamps, t_gt, trans, quat, max_gt_gap)
         self._native_hw = image_size_of(self._rgb[0])
+        check_intrinsics_for_size(K, self._native_hw, self.root / "K.txt (or dataset.fx/fy/cx/cy)")
         self._hw = tuple(size) if size is not None else self._native_hw
         self._K = intrinsics_for_size(K, self._native_hw, self._hw)
 
