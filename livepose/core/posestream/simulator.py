@@ -175,6 +175,289 @@ class _Emitter:
         self.poses.append(pose)
 
 
+class StreamSimulator:
+    """One simulated SLAM run over ``gt_poses``: a method per phase of the system's life.
+
+    The set-up phases (geometry of the path, drift directions, episodes, tracking quality)
+    run in the constructor; :meth:`run` then walks the frames and, at every time step,
+    tracks the new frame, applies the episodes, re-registers, closes loops, refines
+    locally and, at the last frame, optimises globally. Every random draw comes from one
+    generator in a fixed order, so the stream is a pure function of the inputs.
+    """
+
+    def __init__(self, gt_poses: np.ndarray, params: SimulatorParams | str = "scannet_like", seed: int = 0, fps: float = 30.0) -> None:
+        self.p = PRESETS[params] if isinstance(params, str) else params
+        self.G = np.asarray(gt_poses, dtype=np.float64)
+        self.N = int(self.G.shape[0])
+        self.seed = int(seed)
+        self.fps = float(fps)
+        self.rng = np.random.default_rng([int(seed), 1729])
+        self._path_geometry()
+        self._draw_drift_directions()
+        self._plan_episodes()
+        self._draw_tracking_quality()
+        p, fps = self.p, self.fps
+        self.refine_every = max(1, int(round(fps / p.refine_hz)))
+        self.window = max(1, int(round(p.refine_window_s * fps)))
+        self.min_gap = int(round(p.loop_min_gap_s * fps))
+        self.cooldown = int(round(p.loop_cooldown_s * fps))
+        self.cos_loop = np.cos(np.deg2rad(p.loop_angle_deg))
+        N = self.N
+        self.drift = np.eye(4)  # current world-frame tracking error
+        self.err = np.full((N, 4, 4), np.nan)  # current world-frame error of every frame's estimate
+        self.jitter = np.zeros((N, 6))  # camera-frame jitter (rotvec, trans) of every frame's estimate
+        self.offsets = np.tile(np.eye(4), (N, 1, 1))  # episode error of each frame's estimate, on top of the drift
+        self.out = _Emitter()
+        self.last_loop = -(10**9)
+        self.loops: list[tuple[int, int]] = []
+
+    # ------------------------------------------------------------------ set-up phases
+
+    def _path_geometry(self) -> None:
+        """Path length of every frame step (translation + weighted rotation) and "up"."""
+        G, N, p = self.G, self.N, self.p
+        self.has_gt = np.isfinite(G).all(axis=(1, 2))
+        self.centres = np.where(self.has_gt[:, None], G[:, :3, 3], np.nan)
+        self.axes = np.where(self.has_gt[:, None], G[:, :3, 2], np.nan)
+        step = np.zeros(N)
+        for f in range(1, N):
+            if self.has_gt[f] and self.has_gt[f - 1]:
+                dR = G[f - 1, :3, :3].T @ G[f, :3, :3]
+                ang = np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
+                step[f] = np.linalg.norm(self.centres[f] - self.centres[f - 1]) + p.rot_weight_m_per_rad * ang
+        self.step = step
+        self.path_total = float(step.sum())
+        self.path_len = np.cumsum(step)
+        # gravity keeps roll and pitch honest: rotation drift and jumps are mostly about "up"
+        # (estimated as minus the mean camera y axis, OpenCV y points down)
+        down = np.nanmean(G[self.has_gt, :3, 1], axis=0) if self.has_gt.any() else np.array([0.0, 1.0, 0.0])
+        self.up = -down / max(np.linalg.norm(down), 1e-9)
+
+    def _about_up(self, v: np.ndarray, vertical: float) -> np.ndarray:
+        """Scale the component of ``v`` along "up" by ``vertical``."""
+        return v + (vertical - 1.0) * (v @ self.up) * self.up
+
+    def _draw_drift_directions(self) -> None:
+        """A fixed bias direction per sequence: mostly horizontal translation, mostly yaw."""
+        rng = self.rng
+        bias_t = self._about_up(rng.normal(size=3), 0.3)
+        self.bias_t = bias_t / np.linalg.norm(bias_t)
+        bias_r = self._about_up(rng.normal(size=3), 3.0)
+        self.bias_r = bias_r / np.linalg.norm(bias_r)
+
+    def _plan_episodes(self) -> None:
+        """Lost stretches and slips, one per equal slice of the sequence away from its ends.
+
+        Their count follows the duration, in random order, so short sequences get their
+        share and the statistics do not hinge on a lucky draw.
+        """
+        p, N, fps, rng = self.p, self.N, self.fps, self.rng
+        minutes = N / fps / 60.0
+        fix_frames = max(1, int(round(p.reloc_fix_s * fps)))
+        kinds: list[str] = []
+        for kind, rate in (("lost", p.lost_per_min), ("slip", p.slip_per_min)):
+            if rate > 0:
+                kinds += [kind] * max(1, int(round(rate * minutes)))
+        kinds = [kinds[k] for k in rng.permutation(len(kinds))]
+        self.lost = ~self.has_gt.copy()
+        self.episodes: list[dict] = []
+        for k, kind in enumerate(kinds):
+            lo = int(N * (0.08 + 0.84 * k / len(kinds)))
+            hi = int(N * (0.08 + 0.84 * (k + 1) / len(kinds)))
+            if kind == "lost":
+                ramp = max(1, int(round(rng.uniform(p.lost_min_s, p.lost_max_s) * fps)))
+                hold = fix_frames
+            else:
+                ramp = max(1, int(round(p.slip_ramp_s * fps * rng.uniform(0.7, 1.3))))
+                hold = max(1, int(round(p.slip_hold_s * fps * rng.uniform(0.7, 1.3))))
+            if hi - lo <= ramp + hold + 1:
+                continue
+            start = int(rng.integers(lo, hi - ramp - hold))
+            if start + ramp + hold >= N - 1:
+                continue
+            ep = {"kind": kind, "start": start, "end": start + ramp, "fix": start + ramp + hold}
+            if kind == "lost":
+                self.lost[start:start + ramp] = True
+            self.episodes.append(ep)
+        self.episode_at = np.full(N, -1)
+        for k, ep in enumerate(self.episodes):
+            self.episode_at[ep["start"]:ep["fix"]] = k
+
+    def _draw_tracking_quality(self) -> None:
+        """Texture, motion blur: a smooth log-normal multiplier of the drift rate."""
+        p, N, rng = self.p, self.N, self.rng
+        self.quality = np.ones(N)
+        if p.quality_sigma > 0:
+            a = np.exp(-1.0 / max(p.quality_time_s * self.fps, 1e-9))
+            z = rng.normal()
+            for f in range(N):
+                z = a * z + np.sqrt(1 - a * a) * rng.normal() if f else z
+                self.quality[f] = np.exp(p.quality_sigma * z - 0.5 * p.quality_sigma**2)
+
+    # ------------------------------------------------------------------ per-step phases
+
+    def _estimate(self, f: int) -> np.ndarray:
+        jit = _err(self.jitter[f, :3], self.jitter[f, 3:])
+        return self.err[f] @ self.G[f] @ jit
+
+    def _track(self, t: int) -> None:
+        """Tracking drift: a biased, mean-reverting random walk driven by the path step."""
+        if not (self.has_gt[t] and t > 0):
+            return
+        p, rng = self.p, self.rng
+        noise_t = rng.normal(size=3)
+        noise_r = rng.normal(size=3)
+        s = self.step[t] * self.quality[t]
+        dtrans = (p.drift_bias_m_per_m * s) * self.bias_t + p.drift_walk_m_per_sqrt_m * np.sqrt(s) * self._about_up(noise_t, 0.3)
+        drot = np.deg2rad(p.drift_rot_bias_deg_per_m * s) * self.bias_r + np.deg2rad(p.drift_rot_walk_deg_per_sqrt_m) * np.sqrt(s) * self._about_up(noise_r, 3.0) / 3.0
+        drift = self.drift
+        cur_centre = drift[:3, :3] @ self.centres[t] + drift[:3, 3]
+        if p.drift_relax_m > 0:  # mean reversion (Ornstein-Uhlenbeck on the error)
+            drift = _scaled(drift, max(0.0, 1.0 - self.step[t] / p.drift_relax_m), self.centres[t])
+            cur_centre = drift[:3, :3] @ self.centres[t] + drift[:3, 3]
+        self.drift = _about(cur_centre, drot, dtrans) @ drift
+
+    def _episode_offset(self, t: int) -> np.ndarray:
+        """The episode error at t (identity outside episodes); its size is drawn when it starts."""
+        p, rng = self.p, self.rng
+        k_ep = int(self.episode_at[t])
+        if k_ep >= 0 and t == self.episodes[k_ep]["start"]:
+            ep = self.episodes[k_ep]
+            direction = self._about_up(rng.normal(size=3), 0.3)
+            direction /= np.linalg.norm(direction)
+            if ep["kind"] == "lost":
+                size, rot = p.reloc_jump_m * rng.lognormal(0.0, 0.15), p.reloc_jump_rot_deg
+            else:
+                size, rot = p.slip_m * rng.lognormal(0.0, 0.25), p.slip_rot_deg
+            ep["rotvec"] = np.deg2rad(rot) * self._about_up(rng.normal(size=3), 3.0) / 3.0
+            ep["trans"] = size * direction
+            ep["centre"] = self.centres[t].copy()
+        if k_ep >= 0 and t < self.episodes[k_ep]["fix"]:
+            ep = self.episodes[k_ep]
+            # lost: the jump is there when tracking resumes; slip: the error grows over the ramp
+            ramp = 1.0 if ep["kind"] == "lost" else min(1.0, (t - ep["start"] + 1) / (ep["end"] - ep["start"]))
+            return _about(ep["centre"], ramp * ep["rotvec"], ramp * ep["trans"])
+        return np.eye(4)
+
+    def _estimate_new_frame(self, t: int, offset: np.ndarray) -> None:
+        """Frame t's tracking estimate: drift, episode error and jitter (issued last, at t)."""
+        p, rng = self.p, self.rng
+        self.offsets[t] = offset
+        if self.has_gt[t] and not self.lost[t]:
+            self.err[t] = offset @ self.drift
+            self.jitter[t, :3] = np.deg2rad(p.jitter_rot_deg) * rng.normal(size=3) / np.sqrt(3)
+            self.jitter[t, 3:] = p.jitter_trans_m * rng.normal(size=3) / np.sqrt(3)
+
+    def _relocalise(self, t: int, offset: np.ndarray) -> None:
+        """At the end of a lost stretch the lost frames are re-estimated, with the relocalisation error."""
+        k_ep = int(self.episode_at[t])
+        if not (k_ep >= 0 and self.episodes[k_ep]["kind"] == "lost" and t == self.episodes[k_ep]["end"]):
+            return
+        for f in range(self.episodes[k_ep]["start"], t):
+            if self.has_gt[f]:
+                self.lost[f] = False
+                self.offsets[f] = offset
+                self.err[f] = offset @ self.drift
+                self.jitter[f] = 0.0
+                self.out.emit(t, f, self._estimate(f))
+
+    def _reregister(self, t: int) -> None:
+        """The track is re-registered against the map: the episode's error is undone and re-issued."""
+        for ep in self.episodes:
+            if ep["fix"] == t:
+                for f in range(ep["start"], t + 1):
+                    if self.has_gt[f] and not self.lost[f]:
+                        self.err[f] = np.linalg.inv(self.offsets[f]) @ self.err[f]
+                        self.offsets[f] = np.eye(4)
+                        if f < t:
+                            self.out.emit(t, f, self._estimate(f))
+
+    def _close_loop(self, t: int) -> None:
+        """Back at an earlier place: the error is made consistent with it, spread over the loop."""
+        p, rng, err = self.p, self.rng, self.err
+        k_ep = int(self.episode_at[t])
+        # no loop detection while the track is mis-registered after a relocalisation
+        mis_registered = k_ep >= 0 and t < self.episodes[k_ep]["fix"]
+        if not (self.has_gt[t] and not self.lost[t] and not mis_registered and t - self.last_loop >= self.cooldown and t >= self.min_gap):
+            return
+        cand = np.arange(0, t - self.min_gap + 1)
+        ok = (
+            ~self.lost[cand]
+            & self.has_gt[cand]
+            & (self.path_len[t] - self.path_len[cand] >= p.loop_min_path_m)
+            & (np.linalg.norm(self.centres[cand] - self.centres[t], axis=1) < p.loop_radius_m)
+            & (self.axes[cand] @ self.axes[t] > self.cos_loop)
+        )
+        if not ok.any():
+            return
+        i = int(cand[np.flatnonzero(ok)[0]])
+        residual = _err(np.deg2rad(0.2) * rng.normal(size=3) / np.sqrt(3), p.loop_residual_m * rng.normal(size=3) / np.sqrt(3))
+        target = residual @ err[i]
+        correction = target @ np.linalg.inv(err[t])
+        span = max(self.path_len[t] - self.path_len[i], 1e-9)
+        centre_t = err[t][:3, :3] @ self.centres[t] + err[t][:3, 3]
+        for f in range(i + 1, t + 1):
+            if self.has_gt[f] and not self.lost[f]:
+                w = (self.path_len[f] - self.path_len[i]) / span
+                err[f] = _scaled(correction, w, centre_t) @ err[f]
+                if f < t:
+                    self.out.emit(t, f, self._estimate(f))
+        self.drift = err[t].copy()  # tracking continues from the corrected pose
+        self.last_loop = t
+        self.loops.append((i, t))
+
+    def _refine_locally(self, t: int) -> None:
+        """Local bundle adjustment at refine_hz: the recent frames lose part of their jitter."""
+        p, rng = self.p, self.rng
+        if not (t % self.refine_every == self.refine_every - 1 and t < self.N - 1):
+            return
+        for f in range(max(0, t - self.window + 1), t):
+            if self.has_gt[f] and not self.lost[f]:
+                self.jitter[f] *= 1.0 - p.refine_gain
+                self.jitter[f] += np.concatenate([np.deg2rad(0.02) * rng.normal(size=3), 0.001 * rng.normal(size=3)]) / np.sqrt(3)
+                self.out.emit(t, f, self._estimate(f))
+
+    def _optimise_globally(self, t: int) -> None:
+        """At the last frame every frame is re-issued close to its ground truth."""
+        p, rng = self.p, self.rng
+        if t != self.N - 1:
+            return
+        for f in range(0, self.N):
+            if self.has_gt[f] and not self.lost[f]:
+                self.err[f] = _err(
+                    np.deg2rad(p.final_residual_rot_deg) * rng.normal(size=3) / np.sqrt(3),
+                    p.final_residual_m * rng.normal(size=3) / np.sqrt(3),
+                )
+                self.jitter[f] = 0.0
+                if f < t:
+                    self.out.emit(t, f, self._estimate(f))
+
+    # ------------------------------------------------------------------ the run
+
+    def run(self) -> PoseStream:
+        """Walk the frames; frame t's own estimate is the last one issued at t."""
+        for t in range(self.N):
+            self._track(t)
+            offset = self._episode_offset(t)
+            self._estimate_new_frame(t, offset)
+            self._relocalise(t, offset)
+            self._reregister(t)
+            self._close_loop(t)
+            self._refine_locally(t)
+            self._optimise_globally(t)
+            self.out.emit(t, t, self._estimate(t) if self.has_gt[t] and not self.lost[t] else lost_pose())
+        meta = {
+            "name": "simulated",
+            "seed": self.seed,
+            "path_m": self.path_total,
+            "loop_closures": self.loops,
+            "lost_stretches": [(e["start"], e["end"]) for e in self.episodes if e["kind"] == "lost"],
+            "slips": [(e["start"], e["end"], e["fix"]) for e in self.episodes if e["kind"] == "slip"],
+        }
+        out = self.out
+        return sort_stream(np.array(out.issued), np.array(out.frame), np.array(out.poses).reshape(-1, 4, 4), meta)
+
+
 def simulate_stream(gt_poses: np.ndarray, params: SimulatorParams | str = "scannet_like", seed: int = 0, fps: float = 30.0) -> PoseStream:
     """The pose stream a SLAM system would emit while tracking ``gt_poses``.
 
@@ -188,215 +471,4 @@ def simulate_stream(gt_poses: np.ndarray, params: SimulatorParams | str = "scann
     Returns:
         A :class:`PoseStream` where frame f's first estimate is issued at t = f.
     """
-    p = PRESETS[params] if isinstance(params, str) else params
-    G = np.asarray(gt_poses, dtype=np.float64)
-    N = G.shape[0]
-    rng = np.random.default_rng([int(seed), 1729])
-    has_gt = np.isfinite(G).all(axis=(1, 2))
-    centres = np.where(has_gt[:, None], G[:, :3, 3], np.nan)
-    axes = np.where(has_gt[:, None], G[:, :3, 2], np.nan)
-
-    # path length of every frame step: translation + weighted rotation
-    step = np.zeros(N)
-    for f in range(1, N):
-        if has_gt[f] and has_gt[f - 1]:
-            dR = G[f - 1, :3, :3].T @ G[f, :3, :3]
-            ang = np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
-            step[f] = np.linalg.norm(centres[f] - centres[f - 1]) + p.rot_weight_m_per_rad * ang
-    path_total = float(step.sum())
-    path_len = np.cumsum(step)
-
-    # random-walk directions: a fixed bias direction per sequence, plus white noise
-    # gravity keeps roll and pitch honest: rotation drift and jumps are mostly about "up"
-    # (estimated as minus the mean camera y axis, OpenCV y points down)
-    down = np.nanmean(G[has_gt, :3, 1], axis=0) if has_gt.any() else np.array([0.0, 1.0, 0.0])
-    up = -down / max(np.linalg.norm(down), 1e-9)
-
-    def about_up(v: np.ndarray, vertical: float) -> np.ndarray:
-        """Scale the component of ``v`` along "up" by ``vertical``."""
-        return v + (vertical - 1.0) * (v @ up) * up
-
-    bias_t = about_up(rng.normal(size=3), 0.3)  # mostly horizontal
-    bias_t /= np.linalg.norm(bias_t)
-    bias_r = about_up(rng.normal(size=3), 3.0)  # mostly yaw
-    bias_r /= np.linalg.norm(bias_r)
-
-    # episodes (lost stretches, slips), one per equal slice of the sequence away from its
-    # ends, in random order: their count follows the duration, so short sequences get
-    # their share and the statistics do not hinge on a lucky draw
-    minutes = N / fps / 60.0
-    fix_frames = max(1, int(round(p.reloc_fix_s * fps)))
-    kinds: list[str] = []
-    for kind, rate in (("lost", p.lost_per_min), ("slip", p.slip_per_min)):
-        if rate > 0:
-            kinds += [kind] * max(1, int(round(rate * minutes)))
-    kinds = [kinds[k] for k in rng.permutation(len(kinds))]
-    lost = ~has_gt.copy()
-    episodes: list[dict] = []
-    for k, kind in enumerate(kinds):
-        lo = int(N * (0.08 + 0.84 * k / len(kinds)))
-        hi = int(N * (0.08 + 0.84 * (k + 1) / len(kinds)))
-        if kind == "lost":
-            ramp = max(1, int(round(rng.uniform(p.lost_min_s, p.lost_max_s) * fps)))
-            hold = fix_frames
-        else:
-            ramp = max(1, int(round(p.slip_ramp_s * fps * rng.uniform(0.7, 1.3))))
-            hold = max(1, int(round(p.slip_hold_s * fps * rng.uniform(0.7, 1.3))))
-        if hi - lo <= ramp + hold + 1:
-            continue
-        start = int(rng.integers(lo, hi - ramp - hold))
-        if start + ramp + hold >= N - 1:
-            continue
-        ep = {"kind": kind, "start": start, "end": start + ramp, "fix": start + ramp + hold}
-        if kind == "lost":
-            lost[start:start + ramp] = True
-        episodes.append(ep)
-    episode_at = np.full(N, -1)
-    for k, ep in enumerate(episodes):
-        episode_at[ep["start"]:ep["fix"]] = k
-
-    # tracking quality (texture, motion blur): a smooth log-normal multiplier of the drift rate
-    quality = np.ones(N)
-    if p.quality_sigma > 0:
-        a = np.exp(-1.0 / max(p.quality_time_s * fps, 1e-9))
-        z = rng.normal()
-        for f in range(N):
-            z = a * z + np.sqrt(1 - a * a) * rng.normal() if f else z
-            quality[f] = np.exp(p.quality_sigma * z - 0.5 * p.quality_sigma**2)
-
-    refine_every = max(1, int(round(fps / p.refine_hz)))
-    window = max(1, int(round(p.refine_window_s * fps)))
-    min_gap = int(round(p.loop_min_gap_s * fps))
-    cooldown = int(round(p.loop_cooldown_s * fps))
-    cos_loop = np.cos(np.deg2rad(p.loop_angle_deg))
-
-    drift = np.eye(4)  # current world-frame tracking error
-    err = np.full((N, 4, 4), np.nan)  # current world-frame error of every frame's estimate
-    jitter = np.zeros((N, 6))  # camera-frame jitter (rotvec, trans) of every frame's estimate
-    out = _Emitter()
-    last_loop = -(10**9)
-    loops: list[tuple[int, int]] = []
-    offsets = np.tile(np.eye(4), (N, 1, 1))  # episode error of each frame's estimate, on top of the drift
-
-    def estimate(f: int) -> np.ndarray:
-        jit = _err(jitter[f, :3], jitter[f, 3:])
-        return err[f] @ G[f] @ jit
-
-    for t in range(N):
-        # ---- tracking estimate of frame t
-        if has_gt[t] and t > 0:
-            noise_t = rng.normal(size=3)
-            noise_r = rng.normal(size=3)
-            s = step[t] * quality[t]
-            dtrans = (p.drift_bias_m_per_m * s) * bias_t + p.drift_walk_m_per_sqrt_m * np.sqrt(s) * about_up(noise_t, 0.3)
-            drot = np.deg2rad(p.drift_rot_bias_deg_per_m * s) * bias_r + np.deg2rad(p.drift_rot_walk_deg_per_sqrt_m) * np.sqrt(s) * about_up(noise_r, 3.0) / 3.0
-            cur_centre = drift[:3, :3] @ centres[t] + drift[:3, 3]
-            if p.drift_relax_m > 0:  # mean reversion (Ornstein-Uhlenbeck on the error)
-                drift = _scaled(drift, max(0.0, 1.0 - step[t] / p.drift_relax_m), centres[t])
-                cur_centre = drift[:3, :3] @ centres[t] + drift[:3, 3]
-            drift = _about(cur_centre, drot, dtrans) @ drift
-        k_ep = int(episode_at[t])
-        if k_ep >= 0 and t == episodes[k_ep]["start"]:  # an episode starts: draw its error
-            ep = episodes[k_ep]
-            direction = about_up(rng.normal(size=3), 0.3)
-            direction /= np.linalg.norm(direction)
-            if ep["kind"] == "lost":
-                size, rot = p.reloc_jump_m * rng.lognormal(0.0, 0.15), p.reloc_jump_rot_deg
-            else:
-                size, rot = p.slip_m * rng.lognormal(0.0, 0.25), p.slip_rot_deg
-            ep["rotvec"] = np.deg2rad(rot) * about_up(rng.normal(size=3), 3.0) / 3.0
-            ep["trans"] = size * direction
-            ep["centre"] = centres[t].copy()
-        if k_ep >= 0 and t < episodes[k_ep]["fix"]:
-            ep = episodes[k_ep]
-            # lost: the jump is there when tracking resumes; slip: the error grows over the ramp
-            ramp = 1.0 if ep["kind"] == "lost" else min(1.0, (t - ep["start"] + 1) / (ep["end"] - ep["start"]))
-            offset = _about(ep["centre"], ramp * ep["rotvec"], ramp * ep["trans"])
-        else:
-            offset = np.eye(4)
-        offsets[t] = offset
-        # frame t's own estimate is emitted last (after this step's corrections);
-        # every other estimate issued at t refers to an earlier frame
-        if has_gt[t] and not lost[t]:
-            err[t] = offset @ drift
-            jitter[t, :3] = np.deg2rad(p.jitter_rot_deg) * rng.normal(size=3) / np.sqrt(3)
-            jitter[t, 3:] = p.jitter_trans_m * rng.normal(size=3) / np.sqrt(3)
-        if k_ep >= 0 and episodes[k_ep]["kind"] == "lost" and t == episodes[k_ep]["end"]:
-            # relocalised: the lost frames are re-estimated (with the relocalisation error)
-            for f in range(episodes[k_ep]["start"], t):
-                if has_gt[f]:
-                    lost[f] = False
-                    offsets[f] = offset
-                    err[f] = offset @ drift
-                    jitter[f] = 0.0
-                    out.emit(t, f, estimate(f))
-        # ---- the track is re-registered against the map: the episode's error is undone
-        for ep in episodes:
-            if ep["fix"] == t:
-                for f in range(ep["start"], t + 1):
-                    if has_gt[f] and not lost[f]:
-                        err[f] = np.linalg.inv(offsets[f]) @ err[f]
-                        offsets[f] = np.eye(4)
-                        if f < t:
-                            out.emit(t, f, estimate(f))
-
-        # ---- loop closure
-        # (no loop detection while the track is mis-registered after a relocalisation)
-        mis_registered = k_ep >= 0 and t < episodes[k_ep]["fix"]
-        if has_gt[t] and not lost[t] and not mis_registered and t - last_loop >= cooldown and t >= min_gap:
-            cand = np.arange(0, t - min_gap + 1)
-            ok = (
-                ~lost[cand]
-                & has_gt[cand]
-                & (path_len[t] - path_len[cand] >= p.loop_min_path_m)
-                & (np.linalg.norm(centres[cand] - centres[t], axis=1) < p.loop_radius_m)
-                & (axes[cand] @ axes[t] > cos_loop)
-            )
-            if ok.any():
-                i = int(cand[np.flatnonzero(ok)[0]])
-                residual = _err(np.deg2rad(0.2) * rng.normal(size=3) / np.sqrt(3), p.loop_residual_m * rng.normal(size=3) / np.sqrt(3))
-                target = residual @ err[i]
-                correction = target @ np.linalg.inv(err[t])
-                span = max(path_len[t] - path_len[i], 1e-9)
-                centre_t = err[t][:3, :3] @ centres[t] + err[t][:3, 3]
-                for f in range(i + 1, t + 1):
-                    if has_gt[f] and not lost[f]:
-                        w = (path_len[f] - path_len[i]) / span
-                        err[f] = _scaled(correction, w, centre_t) @ err[f]
-                        if f < t:
-                            out.emit(t, f, estimate(f))
-                drift = err[t].copy()  # tracking continues from the corrected pose
-                last_loop = t
-                loops.append((i, t))
-
-        # ---- local refinement of the recent frames
-        if t % refine_every == refine_every - 1 and t < N - 1:
-            for f in range(max(0, t - window + 1), t):
-                if has_gt[f] and not lost[f]:
-                    jitter[f] *= 1.0 - p.refine_gain
-                    jitter[f] += np.concatenate([np.deg2rad(0.02) * rng.normal(size=3), 0.001 * rng.normal(size=3)]) / np.sqrt(3)
-                    out.emit(t, f, estimate(f))
-
-        # ---- global optimisation at the last frame: every frame close to ground truth
-        if t == N - 1:
-            for f in range(0, N):
-                if has_gt[f] and not lost[f]:
-                    err[f] = _err(
-                        np.deg2rad(p.final_residual_rot_deg) * rng.normal(size=3) / np.sqrt(3),
-                        p.final_residual_m * rng.normal(size=3) / np.sqrt(3),
-                    )
-                    jitter[f] = 0.0
-                    if f < t:
-                        out.emit(t, f, estimate(f))
-
-        out.emit(t, t, estimate(t) if has_gt[t] and not lost[t] else lost_pose())
-
-    meta = {
-        "name": "simulated",
-        "seed": int(seed),
-        "path_m": float(path_total),
-        "loop_closures": loops,
-        "lost_stretches": [(e["start"], e["end"]) for e in episodes if e["kind"] == "lost"],
-        "slips": [(e["start"], e["end"], e["fix"]) for e in episodes if e["kind"] == "slip"],
-    }
-    return sort_stream(np.array(out.issued), np.array(out.frame), np.array(out.poses).reshape(-1, 4, 4), meta)
+    return StreamSimulator(gt_poses, params, seed=seed, fps=fps).run()
