@@ -49,3 +49,39 @@ def test_errors(tmp_path, capsys):
     assert main(["posestream", "stats", str(bad)]) == 1
     assert "bad.txt:1: expected 14 numbers" in capsys.readouterr().err
     assert main(["posestream", "frobnicate"]) == 2
+
+
+def test_stats_with_a_dataset_reports_ground_truth_figures(tmp_path, capsys):
+    """The static stream of a dataset, measured against that dataset: no tracking error, the
+    same keyframes on the stream as on the ground truth, no bundle update."""
+    small = ["dataset.n_frames=90", "dataset.width=64", "dataset.height=48"]
+    out = tmp_path / "static.txt"
+    assert main(["posestream", "simulate", "posestream=static", *small, f"posestream.out={out}"]) == 0
+    capsys.readouterr()
+    assert main(["posestream", "stats", str(out), "dataset=synthetic", *small]) == 0
+    text = capsys.readouterr().out
+    st = json.loads(text.strip().splitlines()[-1])
+    assert st["rpe_reference"] == "ground_truth" and st["rpe_pairs"] == 89
+    assert st["rpe_trans_median_mm"] < 1e-9 and st["rpe_rot_p95_deg"] < 1e-6
+    assert st["n_keyframes"] == st["n_keyframes_gt"] > 10
+    assert st["n_bundle_updates"] == 0 and st["n_bundles"] == st["n_keyframes"] // 9
+    assert st["updates_per_frame"]["max"] == 0 and [g["upto_frame"] for g in st["growth"]] == [22, 45, 67, 90]
+    assert "on the ground truth (posestream=static)" in text
+    # the filter settings reach the keyframes: 2 cm keyframes give more of them
+    assert main(["posestream", "stats", str(out), "filter.keyframe_translation_m=0.02"]) == 0
+    st2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert st2["n_keyframes"] > st["n_keyframes"] and st2["n_keyframes_gt"] is None and st2["rpe_reference"] == "final_estimates"
+
+
+def test_stats_bad_overrides_and_a_dataset_too_short(tmp_path, capsys):
+    small = ["dataset.n_frames=60", "dataset.width=64", "dataset.height=48"]
+    out = tmp_path / "s.txt"
+    assert main(["posestream", "simulate", "posestream=static", *small, f"posestream.out={out}"]) == 0
+    capsys.readouterr()
+    assert main(["posestream", "stats", str(out), "method=rgbd"]) == 1
+    assert "expected dataset=... / dataset.KEY=... / filter.KEY=... overrides" in capsys.readouterr().err
+    assert main(["posestream", "stats", str(out), "filter.bundle_size=0"]) == 1
+    assert "filter.bundle_size: expected an integer >= 1" in capsys.readouterr().err
+    assert main(["posestream", "stats", str(out), "dataset=synthetic", "dataset.n_frames=40"]) == 1
+    err = capsys.readouterr().err
+    assert "s.txt: an estimate for frame 40" in err and "the dataset has only 40 frames" in err

@@ -1,10 +1,13 @@
 """``livepose posestream simulate|stats``: write a dataset's pose stream, or summarise a stream file.
 
     livepose posestream simulate [hydra overrides] posestream.out=FILE [--plot FILE.png]
-    livepose posestream stats FILE [--plot FILE.png]
+    livepose posestream stats FILE [dataset=... dataset.*=...] [filter.*=...] [--plot FILE.png]
 
 ``stats`` prints a readable summary and, as its last line, one JSON object (n_frames,
-n_estimates, n_update_events, frac_updated, frac_ge_0_5m, frac_ge_1m, frac_ge_2m, ...).
+n_estimates, n_update_events, frac_updated, frac_ge_0_5m, frac_ge_1m, frac_ge_2m, the
+tracking error, keyframes, bundle updates and their growth, ...; docs/data.md). Given a
+dataset, its ground truth is the reference of the tracking error and gets its own
+keyframe count; without one, the stream's final estimates are the reference.
 """
 
 from __future__ import annotations
@@ -35,8 +38,9 @@ def _pop_option(args: list[str], name: str) -> Optional[str]:
     return None
 
 
-def plot_histogram(distances, path: Path, title: str = "") -> Path:
-    """Histogram of per-frame total update distance, clipped at 2 m (the paper's Figure 4)."""
+def plot_histogram(distances, path: Path, title: str = "", update_counts=None) -> Path:
+    """Histogram of per-frame total update distance, clipped at 2 m (the paper's Figure 4),
+    and, when ``update_counts`` is given, beside it the histogram of updates per frame."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,7 +48,9 @@ def plot_histogram(distances, path: Path, title: str = "") -> Path:
     import numpy as np
 
     d = np.clip(np.asarray(distances, dtype=float), 0.0, 2.0)
-    fig, ax = plt.subplots(figsize=(5.0, 3.2), dpi=120)
+    two = update_counts is not None
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(9.6 if two else 5.0, 3.2), dpi=120, squeeze=False)
+    ax = axes[0, 0]
     weights = np.full(d.size, 100.0 / max(d.size, 1))
     ax.hist(d, bins=np.linspace(0.0, 2.0, 41), weights=weights, color="#3a76b0", edgecolor="white", linewidth=0.4)
     ax.set_xlabel("total update distance per frame (m, clipped at 2)")
@@ -52,8 +58,16 @@ def plot_histogram(distances, path: Path, title: str = "") -> Path:
     ax.set_xlim(0, 2.0)
     for x in (0.5, 1.0, 2.0):
         ax.axvline(x, color="0.4", lw=0.6, ls="--")
+    if two:
+        c = np.asarray(update_counts, dtype=int)
+        top = int(max(np.percentile(c, 99), 1)) if c.size else 1
+        cc = np.clip(c, 0, top + 1)
+        ax2 = axes[0, 1]
+        ax2.hist(cc, bins=np.arange(0, top + 3) - 0.5, weights=np.full(c.size, 100.0 / max(c.size, 1)), color="#b0603a", edgecolor="white", linewidth=0.4)
+        ax2.set_xlabel(f"updates per frame (> {top} in the last bar)")
+        ax2.set_ylabel("% of frames")
     if title:
-        ax.set_title(title, fontsize=9)
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -62,11 +76,50 @@ def plot_histogram(distances, path: Path, title: str = "") -> Path:
     return path
 
 
-def summarise(stream, source: str, plot: Optional[str] = None) -> dict:
-    """Print the readable summary and the JSON line; optionally write the histogram."""
-    from livepose.core.posestream.ops import stream_stats, total_update_distance
+def _fmt(value, spec: str, unit: str = "") -> str:
+    return "n/a" if value is None else f"{value:{spec}}{unit}"
+
+
+def stats_figures(stream, gt_poses=None, filter_cfg=None) -> dict:
+    """Every figure ``posestream stats`` prints, as one JSON-ready dict (docs/data.md).
+
+    ``gt_poses`` (N, 4, 4): the dataset's ground truth, the reference of the tracking
+    error, replayed through the filter as ``posestream=static`` for its keyframe count;
+    None: the stream's final estimates are the reference and there is no GT count.
+    """
+    import numpy as np
+
+    from livepose.core.posestream import analysis
+    from livepose.core.posestream.ops import stream_stats
+    from livepose.core.posestream.static import static_stream
 
     st = stream_stats(stream)
+    n = stream.n_frames if gt_poses is None else len(gt_poses)
+    if gt_poses is not None:
+        reference, st["rpe_reference"] = np.asarray(gt_poses, dtype=np.float64), "ground_truth"
+    else:
+        reference, st["rpe_reference"] = analysis.final_estimates(stream, n), "final_estimates"
+    st.update(analysis.relative_pose_error(analysis.initial_estimates(stream, n), reference).summary())
+    counts = analysis.updates_per_frame(stream, n)
+    st["updates_per_frame"] = analysis.count_distribution(counts)
+    replay = analysis.replay_filter(stream, n, filter_cfg)
+    st["filter"] = replay.meta["filter"]
+    st["n_keyframes"] = len(replay.keyframes)
+    st["n_keyframes_gt"] = len(analysis.replay_filter(static_stream(gt_poses), n, filter_cfg).keyframes) if gt_poses is not None else None
+    st["n_bundles"] = replay.n_bundles
+    st["n_bundle_updates"] = replay.n_updates
+    st["bundle_updates_per_bundle"] = replay.n_updates / replay.n_bundles if replay.n_bundles else 0.0
+    st["growth"] = replay.growth()
+    return st
+
+
+def summarise(stream, source: str, plot: Optional[str] = None, gt_poses=None, filter_cfg=None) -> dict:
+    """Print the readable summary and the JSON line; optionally write the histograms."""
+    from livepose.core.posestream.analysis import updates_per_frame
+    from livepose.core.posestream.ops import total_update_distance
+
+    st = stats_figures(stream, gt_poses, filter_cfg)
+    upf = st["updates_per_frame"]
     print(f"pose stream {source}")
     print(f"  frames              {st['n_frames']}")
     print(f"  estimates (lines)   {st['n_estimates']}   lost: {st['n_lost_estimates']}")
@@ -74,9 +127,25 @@ def summarise(stream, source: str, plot: Optional[str] = None) -> dict:
     print(f"  frames updated      {100 * st['frac_updated']:.1f}%")
     print(f"  total update distance per frame: median {st['median_update_m']:.3f} m, max {st['max_update_m']:.3f} m")
     print(f"    >= 0.5 m  {100 * st['frac_ge_0_5m']:.1f}%    >= 1 m  {100 * st['frac_ge_1m']:.1f}%    >= 2 m  {100 * st['frac_ge_2m']:.1f}%")
+    print(f"  updates per frame: median {_fmt(upf['median'], '.0f')}, 95th percentile {_fmt(upf['p95'], '.0f')}, max {_fmt(upf['max'], 'd')}")
+    print("    % of frames by count: " + "  ".join(f"{k}: {v:.1f}" for k, v in upf["percent_by_count"].items()))
+    ref = "the ground truth" if st["rpe_reference"] == "ground_truth" else "the stream's final estimates"
+    print(f"  tracking error of the first estimates, one frame apart (RPE against {ref}, {st['rpe_pairs']} pairs):")
+    print(f"    translation median {_fmt(st['rpe_trans_median_mm'], '.1f', ' mm')}, 95th percentile {_fmt(st['rpe_trans_p95_mm'], '.1f', ' mm')}"
+          f"    rotation median {_fmt(st['rpe_rot_median_deg'], '.3f', ' deg')}, 95th percentile {_fmt(st['rpe_rot_p95_deg'], '.3f', ' deg')}"
+          f"    (the reference camera moves {_fmt(st['motion_median_mm'], '.1f', ' mm')} per frame, median)")
+    flt = st["filter"]
+    gt_kf = f"   on the ground truth (posestream=static): {st['n_keyframes_gt']}" if st["n_keyframes_gt"] is not None else ""
+    print(f"  keyframes ({100 * flt['keyframe_translation_m']:g} cm / {flt['keyframe_rotation_deg']:g} deg): {st['n_keyframes']}{gt_kf}")
+    print(f"  bundles of {flt['bundle_size']}: {st['n_bundles']}   bundle updates (threshold {flt['update_threshold_m']:g} m): "
+          f"{st['n_bundle_updates']} ({st['bundle_updates_per_bundle']:.2f} per bundle)")
+    print("    as the sequence grows:  up to frame | bundles | updates so far | updates in the quarter per bundle")
+    for row in st["growth"]:
+        print(f"      {row['upto_frame']:>10d} | {row['bundles']:>7d} | {row['updates']:>14d} | {row['updates_per_bundle_in_slice']:.2f}")
     if plot:
-        _, dist = total_update_distance(stream)
-        out = plot_histogram(dist, Path(plot), title=Path(source).name)
+        frames, dist = total_update_distance(stream)
+        counts = updates_per_frame(stream)[frames]  # the same frames as the distances
+        out = plot_histogram(dist, Path(plot), title=Path(source).name, update_counts=counts)
         print(f"  histogram           {out}")
     print(json.dumps(st))
     return st
@@ -112,7 +181,7 @@ def _simulate(args: list[str]) -> int:
     )
     path = write_posestream(out, stream, header=header)
     print(f"wrote {len(stream)} estimates for {len(dataset)} frames to {path}")
-    summarise(stream, str(path), plot)
+    summarise(stream, str(path), plot, gt_poses=dataset.gt_poses)
     return 0
 
 
@@ -121,10 +190,36 @@ def _stats(args: list[str]) -> int:
 
     parser = argparse.ArgumentParser(prog="livepose posestream stats", description="summarise a LivePose pose-stream file")
     parser.add_argument("file", help="a LivePose pose-stream file")
-    parser.add_argument("--plot", metavar="FILE.png", help="write a histogram of the total update distance (clipped at 2 m)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                        help="dataset=... / dataset.*=... (the ground truth to measure against), filter.*=... (keyframes, bundles)")
+    parser.add_argument("--plot", metavar="FILE.png", help="write histograms of the total update distance (clipped at 2 m) and of the updates per frame")
     ns = parser.parse_args(args)
-    summarise(read_posestream(ns.file), ns.file, ns.plot)
+    bad = [o for o in ns.overrides if "=" not in o or not o.lstrip("+~").split("=", 1)[0].split(".", 1)[0] in ("dataset", "filter")]
+    if bad:
+        raise ConfigError(f"livepose posestream stats: expected dataset=... / dataset.KEY=... / filter.KEY=... overrides after the file, got {bad}")
+    stream = read_posestream(ns.file)  # a bad file fails before any dataset is opened
+    cfg = _compose_stats(ns.overrides)
+    gt = None
+    if any(o.lstrip("+~").startswith("dataset") for o in ns.overrides):
+        from livepose.core.datasets import open_dataset
+        from livepose.core.posestream.ops import complete_for_dataset
+
+        dataset = open_dataset(cfg.dataset)
+        stream = complete_for_dataset(stream, len(dataset), source=ns.file)
+        gt = dataset.gt_poses
+    summarise(stream, ns.file, ns.plot, gt_poses=gt, filter_cfg=cfg.filter)
     return 0
+
+
+def _compose_stats(overrides: list[str]):
+    from livepose.core.config import compose
+
+    try:
+        return compose("posestream_stats", overrides)
+    except ConfigError:
+        raise
+    except Exception as exc:  # hydra's override and config errors: one line naming the override
+        raise ConfigError(f"livepose posestream stats: {exc}") from None
 
 
 def main(argv: Sequence[str]) -> int:
