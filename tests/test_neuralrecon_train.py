@@ -125,7 +125,9 @@ def test_chain_episodes_replay_earlier_updates_and_only_remove_what_they_hold():
     from livepose.plugins.neuralrecon.train import make_chain_episodes
 
     dataset = open_dataset({"name": "synthetic", "n_frames": 400, "height": 60, "width": 80})
-    stream = make_posestream({"name": "simulated", "preset": "scannet_like", "seed": 0}, dataset)
+    # the severe stream: 7 updates in 400 frames (scannet_like updates 4 bundles there since
+    # the simulator's corrections stopped re-touching the whole history, issue 23)
+    stream = make_posestream({"name": "simulated", "preset": "severe", "seed": 0}, dataset)
     trace = record_trace(stream, 400)
     short = make_episodes(trace)
     chains = make_chain_episodes(trace, 8)

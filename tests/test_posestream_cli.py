@@ -73,6 +73,19 @@ def test_stats_with_a_dataset_reports_ground_truth_figures(tmp_path, capsys):
     assert st2["n_keyframes"] > st["n_keyframes"] and st2["n_keyframes_gt"] is None and st2["rpe_reference"] == "final_estimates"
 
 
+def test_stats_of_a_simulated_stream_and_its_plot(tmp_path, capsys):
+    small = ["dataset.n_frames=150", "dataset.width=64", "dataset.height=48"]
+    out = tmp_path / "s.txt"
+    png = tmp_path / "h.png"
+    assert main(["posestream", "simulate", *small, f"posestream.out={out}", "--plot", str(png)]) == 0
+    st = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # simulate measures against the dataset it simulated on
+    assert st["rpe_reference"] == "ground_truth" and st["n_keyframes_gt"] is not None
+    assert 0 < st["rpe_trans_median_mm"] < 8.0 and st["n_bundle_updates"] >= 1
+    assert st["updates_per_frame"]["median"] >= 1
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
 def test_stats_bad_overrides_and_a_dataset_too_short(tmp_path, capsys):
     small = ["dataset.n_frames=60", "dataset.width=64", "dataset.height=48"]
     out = tmp_path / "s.txt"

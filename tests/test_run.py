@@ -13,7 +13,7 @@ from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.runner import CHECKPOINT_FILE, run_online
 
 #: tiny end-to-end settings: a short synthetic sequence (80 frames, one lap and a quarter, so the
-#: simulated SLAM closes its loop at t=60 and optimises globally at t=79), small frames,
+#: simulated SLAM closes its loop at t=69 and updates two bundles there), small frames,
 #: coarse voxels, sparse evaluation
 TINY = ["dataset.n_frames=80", "dataset.height=120", "dataset.width=160", "method.voxel_size=0.08",
         "eval.stride=8", "eval.trim=false", "eval.workers=1"]

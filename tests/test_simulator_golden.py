@@ -36,12 +36,12 @@ def synthetic_gt():
 
 GOLDEN = {
     # (preset, seed): fingerprint on the default synthetic room (400 frames)
-    ("scannet_like", 0): "9ae3fc5c5eee6533",
-    ("scannet_like", 5): "022400c90938939f",
-    ("mild", 0): "d6f3b5d8af6339f1",
-    ("severe", 0): "f2c45d51fc2c50bc",
+    ("scannet_like", 0): "d3a0c765856a80a2",
+    ("scannet_like", 5): "86c9504c0354c5ab",
+    ("mild", 0): "106b070be3276650",
+    ("severe", 0): "e39430fd73ab5433",
 }
-GOLDEN_GAPS = "11764b022930ad81"  # scannet_like, seed 1, on the default room with frames 100-104 and 250 without ground truth
+GOLDEN_GAPS = "a25f4524fcc55ae4"  # scannet_like, seed 1, on the default room with frames 100-104 and 250 without ground truth
 
 
 @pytest.mark.parametrize("preset,seed", sorted(GOLDEN))
