@@ -94,6 +94,19 @@ def test_missing_gt_frames_are_lost_forever():
     assert (s.frame == 50).sum() == 1 and not np.isfinite(s.poses[s.frame == 50]).all()
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_every_frame_with_ground_truth_ends_valid_even_among_holes(seed):
+    """Every third frame without ground truth (episodes start on such frames too): the
+    others still end with a finite estimate, the holes never get one."""
+    gt = np.tile(np.eye(4), (600, 1, 1))
+    gt[:, 0, 3] = np.linspace(0, 6, 600)
+    gt[::3] = np.nan
+    s = simulate_stream(gt, "severe", seed=seed)
+    has = np.isfinite(gt).all(axis=(1, 2))
+    assert np.isfinite(s.poses_at(599, 600)[has]).all()
+    assert not np.isfinite(s.poses[np.isin(s.frame, np.flatnonzero(~has))]).all(axis=(1, 2)).any()
+
+
 def test_config_errors():
     with pytest.raises(ConfigError, match="preset='nope' is unknown"):
         params_from_config({"preset": "nope"})

@@ -4,5 +4,5 @@
 # and bundle updates (filter.keyframe_translation_m=... etc.).
 defaults:
   - _self_
-  - dataset: synthetic          # dataset=hololens | dvmvs dataset.root=DIR | scannet | tum | sevenscenes
+  - dataset: synthetic          # dataset=hololens | dvmvs dataset.root=DIR | scannet | tum | sevenscenes | strayscanner | record3d | colmap
   - filter: default

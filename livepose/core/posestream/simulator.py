@@ -374,6 +374,13 @@ class StreamSimulator:
         centre = self.drift[:3, :3] @ self.centres[t] + self.drift[:3, 3]  # where the track puts the camera
         self.drift = _about(centre, drot, dtrans) @ self.drift
 
+    def _nearest_centre(self, t: int) -> np.ndarray:
+        """The camera centre at t, or at the nearest frame with ground truth (origin if none)."""
+        known = np.flatnonzero(self.has_gt)
+        if known.size == 0:
+            return np.zeros(3)
+        return self.centres[known[np.argmin(np.abs(known - t))]].copy()
+
     def _episode_offset(self, t: int) -> np.ndarray:
         """The episode error at t (identity outside episodes); its size is drawn when it starts."""
         p = self.p
@@ -390,7 +397,7 @@ class StreamSimulator:
                 size, rot = p.slip_m * math.exp(p.slip_spread * ep["size_z"]), p.slip_rot_deg
             ep["rotvec"] = math.radians(rot) * self._shaped(3.0)
             ep["trans"] = size * direction
-            ep["centre"] = self.centres[t].copy()
+            ep["centre"] = self._nearest_centre(t)
         # lost: the jump is there when tracking resumes; slip: the error grows over the ramp
         ramp = 1.0 if ep["kind"] == "lost" else min(1.0, (t - ep["start"] + 1) / (ep["end"] - ep["start"]))
         return _about(ep["centre"], ramp * ep["rotvec"], ramp * ep["trans"])
