@@ -129,6 +129,8 @@ def test_config_errors():
             params_from_config({"preset": "scannet_like", "params": {key: value}})
     with pytest.raises(ConfigError, match="posestream.params: expected a mapping"):
         params_from_config({"params": [1, 2]})
+    with pytest.raises(ConfigError, match="preset='bogus' is unknown"):
+        simulate_stream(np.tile(np.eye(4), (5, 1, 1)), "bogus")
     with pytest.raises(ConfigError, match="posestream.fps: expected a frame rate > 0"):
         simulate_stream(np.tile(np.eye(4), (5, 1, 1)), "mild", fps=0.0)
 

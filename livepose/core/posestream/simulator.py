@@ -225,7 +225,7 @@ class StreamSimulator:
     """
 
     def __init__(self, gt_poses: np.ndarray, params: SimulatorParams | str = "scannet_like", seed: int = 0, fps: float = 30.0) -> None:
-        self.p = PRESETS[params] if isinstance(params, str) else params
+        self.p = params_from_config({"preset": params}) if isinstance(params, str) else params
         self.G = np.asarray(gt_poses, dtype=np.float64).reshape(-1, 4, 4)
         self.N = int(self.G.shape[0])
         self.seed = int(seed)
