@@ -301,7 +301,9 @@ class Recorder(RunCallback):
 def test_callbacks_see_every_step_checkpoint_and_the_poses_of_each_update(tmp_path):
     rec = Recorder()
     old_style: list[int] = []
-    m = run_online(_cfg(), tmp_path / "run", on_step=lambda t, events: old_style.append(t), callbacks=[rec])
+    # a 1 cm threshold: the simulator's local refinement then updates bundles within 40 frames
+    # (its model 2 has no pass at the last frame that moved every bundle, docs/data.md)
+    m = run_online(_cfg("filter.update_threshold_m=0.01"), tmp_path / "run", on_step=lambda t, events: old_style.append(t), callbacks=[rec])
     kinds = [c[0] for c in rec.calls]
     assert kinds[0] == "start" and kinds[-1] == "end" and kinds.count("step") == 40 == len(old_style)
     assert rec.calls[0][1:5] == (0, 40, "rgbd", "deintegrate") and rec.calls[0][5] == m["fingerprint"]

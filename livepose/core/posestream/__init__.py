@@ -47,7 +47,7 @@ def posestream_specs() -> list:
         PoseStreamSpec("static", "ground-truth poses, each issued at its own frame, never updated", _make_static),
         PoseStreamSpec("livepose", "a LivePose pose-stream file: issued frame, frame, 3x4 camera-to-world per line", _make_livepose),
         PoseStreamSpec("trajectory", "a trajectory file (TUM: t tx ty tz qx qy qz qw, or KITTI 3x4 rows), one pose per frame, no updates", _make_trajectory),
-        PoseStreamSpec("simulated", "SLAM simulator: drift, local refinement, loop closures, lost tracking, final optimisation", _make_simulated),
+        PoseStreamSpec("simulated", "SLAM simulator: smooth drift, tracking noise, slips, lost tracking, 3 Hz back-end corrections and loop closures", _make_simulated),
     ]
 
 
