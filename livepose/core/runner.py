@@ -247,7 +247,15 @@ def _resume_path(value: Any) -> Path:
 
 
 def _estimates_by_step(stream: Any, n: int) -> dict[int, dict[int, np.ndarray]]:
-    """{t: {frame: 4x4 camera-to-world}} for t < n and frames < n (later ones are cut off)."""
+    """{t: {frame: 4x4 camera-to-world}} for t < n and frames < n (later ones are cut off).
+
+    An online stream (a SLAM in the loop) gives a lazy view instead: looking up step t
+    computes it then (docs/slam.md).
+    """
+    from livepose.core.posestream.online import OnlineEstimates, OnlinePoseStream
+
+    if isinstance(stream, OnlinePoseStream):
+        return OnlineEstimates(stream, n)  # type: ignore[return-value]
     out: dict[int, dict[int, np.ndarray]] = {}
     for t, poses in stream.events():
         if t >= n:
@@ -272,6 +280,7 @@ def _align_gravity(mode: Any, method_spec: Any, dataset: Any, stream: Any) -> tu
     the dataset has none.
     """
     from livepose.core.datasets.aligned import GravityAligned, estimate_up, rotation_to_z_up, transform_poses
+    from livepose.core.posestream.online import OnlinePoseStream
     from livepose.core.posestream.stream import PoseStream
 
     if mode not in (True, False, "auto"):
@@ -290,6 +299,8 @@ def _align_gravity(mode: Any, method_spec: Any, dataset: Any, stream: Any) -> tu
         return dataset, stream
     T = rotation_to_z_up(up)
     log.info("align_gravity=%s: up %s -> +z (rotation %.1f deg)", mode, np.round(up, 3).tolist(), angle)
+    if isinstance(stream, OnlinePoseStream):  # stays online: each step's estimates are rotated as they come
+        return GravityAligned(dataset, T), stream.transformed(T, align_gravity=T.tolist())
     aligned = PoseStream(stream.issued, stream.frame, transform_poses(T, stream.poses),
                          dict(stream.meta, align_gravity=T.tolist()))
     return GravityAligned(dataset, T), aligned
@@ -751,6 +762,8 @@ def _warm_up(parts: Any, dataset: Any, estimates: dict[int, dict[int, np.ndarray
         pose = estimates.get(t, {}).get(t)
         if pose is not None and pose_is_valid(pose):
             break
+        if getattr(estimates, "online", False):
+            return  # never compute an online stream ahead of the frames
     else:
         return
     bundle = Bundle(-1, [dataset[t]], np.asarray(pose, dtype=np.float64)[None])

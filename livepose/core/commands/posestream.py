@@ -1,6 +1,6 @@
-"""``livepose posestream simulate|stats``: write a dataset's pose stream, or summarise a stream file.
+"""``livepose posestream write|stats``: write a dataset's pose stream, or summarise a stream file.
 
-    livepose posestream simulate [hydra overrides] posestream.out=FILE [--plot FILE.png]
+    livepose posestream write [hydra overrides] posestream.out=FILE [--plot FILE.png]
     livepose posestream stats FILE [dataset=... dataset.*=...] [filter.*=...] [--plot FILE.png]
 
 ``stats`` prints a readable summary and, as its last line, one JSON object (n_frames,
@@ -8,6 +8,10 @@ n_estimates, n_update_events, frac_updated, frac_ge_0_5m, frac_ge_1m, frac_ge_2m
 tracking error, keyframes, bundle updates and their growth, ...; docs/data.md). Given a
 dataset, its ground truth is the reference of the tracking error and gets its own
 keyframe count; without one, the stream's final estimates are the reference.
+``write`` (alias: ``simulate``) makes the stream of any ``posestream=`` (simulated, static,
+livepose, trajectory, slam) and adds to that JSON line the trajectory errors against the
+dataset's ground truth (ate_initial_m, ate_final_m) and, for a computed stream such as
+``slam``, its figures (ms_per_frame, n_loops, n_lost).
 """
 
 from __future__ import annotations
@@ -113,8 +117,9 @@ def stats_figures(stream, gt_poses=None, filter_cfg=None) -> dict:
     return st
 
 
-def summarise(stream, source: str, plot: Optional[str] = None, gt_poses=None, filter_cfg=None) -> dict:
-    """Print the readable summary and the JSON line; optionally write the histograms."""
+def summarise(stream, source: str, plot: Optional[str] = None, gt_poses=None, filter_cfg=None,
+              extra: Optional[dict] = None) -> dict:
+    """Print the readable summary and the JSON line (with ``extra``'s keys); optionally write the histograms."""
     from livepose.core.posestream.analysis import updates_per_frame
     from livepose.core.posestream.ops import total_update_distance
 
@@ -147,11 +152,13 @@ def summarise(stream, source: str, plot: Optional[str] = None, gt_poses=None, fi
         counts = updates_per_frame(stream)[frames]  # the same frames as the distances
         out = plot_histogram(dist, Path(plot), title=Path(source).name, update_counts=counts)
         print(f"  histogram           {out}")
+    if extra:
+        st.update(extra)
     print(json.dumps(st))
     return st
 
 
-def _simulate(args: list[str]) -> int:
+def _write(args: list[str]) -> int:
     from livepose.core.config import compose
     from livepose.core.datasets import open_dataset
     from livepose.core.posestream import make_posestream
@@ -166,13 +173,19 @@ def _simulate(args: list[str]) -> int:
         else:
             rest.append(a)
     if not out:
-        raise ConfigError("livepose posestream simulate: posestream.out=FILE is required (where to write the stream)")
+        raise ConfigError("livepose posestream write: posestream.out=FILE is required (where to write the stream)")
     if Path(out).is_dir():
-        raise ConfigError(f"livepose posestream simulate: posestream.out={out} is a folder; give the name of the file to write")
+        raise ConfigError(f"livepose posestream write: posestream.out={out} is a folder; give the name of the file to write")
     cfg = compose("posestream_cli", rest)
     dataset = open_dataset(cfg.dataset)
     stream = make_posestream(cfg.posestream, dataset)
     from omegaconf import OmegaConf
+
+    from livepose.core.posestream.accuracy import trajectory_summary
+    from livepose.core.posestream.online import OnlinePoseStream
+
+    if isinstance(stream, OnlinePoseStream):
+        stream = _run_with_progress(stream, dataset.describe())
 
     header = (
         f"LivePose pose stream: issued_frame frame r00 r01 r02 t0 r10 r11 r12 t1 r20 r21 r22 t2\n"
@@ -181,8 +194,34 @@ def _simulate(args: list[str]) -> int:
     )
     path = write_posestream(out, stream, header=header)
     print(f"wrote {len(stream)} estimates for {len(dataset)} frames to {path}")
-    summarise(stream, str(path), plot, gt_poses=dataset.gt_poses)
+    extra = trajectory_summary(stream, dataset.gt_poses)
+    extra.update({k: stream.meta[k] for k in _COMPUTED_KEYS if k in stream.meta})
+    summarise(stream, str(path), plot, gt_poses=dataset.gt_poses, extra=extra)
     return 0
+
+
+#: figures of a computed stream (posestream=slam) added to ``write``'s JSON line
+_COMPUTED_KEYS = ("ms_per_frame", "ms_per_frame_read", "cpu_ms_per_frame", "n_loops", "n_lost", "n_keyframes", "cache",
+                  "load_avg_1m")
+
+
+def _run_with_progress(stream, label: str):
+    """Compute an online stream step by step with a progress bar (frames/s, its own status figures)."""
+    from tqdm import tqdm
+
+    n = stream.n_frames
+    bar = tqdm(total=n, desc=f"{stream.meta.get('posestream', 'stream')} {label}", unit="frame", mininterval=0.5,
+               dynamic_ncols=True)
+    status = getattr(stream, "status", None)
+
+    def tick(t: int) -> None:
+        bar.update(1)
+        if status is not None and (t % 10 == 0 or t == n - 1):
+            bar.set_postfix(status(), refresh=False)
+
+    done = stream.run(on_step=tick)
+    bar.close()
+    return done
 
 
 def _stats(args: list[str]) -> int:
@@ -228,11 +267,11 @@ def main(argv: Sequence[str]) -> int:
         print(USAGE)
         return 0 if args else 2
     sub, rest = args[0], args[1:]
-    if sub == "simulate" and any(a in ("-h", "--help") for a in rest):
+    if sub in ("write", "simulate") and any(a in ("-h", "--help") for a in rest):
         print(USAGE)
         return 0
-    if sub == "simulate":
-        return _simulate(rest)
+    if sub in ("write", "simulate"):  # simulate: the older name, kept as an alias
+        return _write(rest)
     if sub == "stats":
         return _stats(rest)
     print(f"livepose posestream: unknown subcommand {sub!r}\n\n{USAGE}", file=sys.stderr)

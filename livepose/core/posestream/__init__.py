@@ -40,6 +40,12 @@ def _make_trajectory(cfg: Any, dataset: Any) -> PoseStream:
     return make_trajectory(cfg, dataset)
 
 
+def _make_slam(cfg: Any, dataset: Any) -> PoseStream:
+    from livepose.core.posestream.slam import make_slam
+
+    return make_slam(cfg, dataset)
+
+
 def posestream_specs() -> list:
     from livepose.core.specs import PoseStreamSpec
 
@@ -48,6 +54,7 @@ def posestream_specs() -> list:
         PoseStreamSpec("livepose", "a LivePose pose-stream file: issued frame, frame, 3x4 camera-to-world per line", _make_livepose),
         PoseStreamSpec("trajectory", "a trajectory file (TUM: t tx ty tz qx qy qz qw, or KITTI 3x4 rows), one pose per frame, no updates", _make_trajectory),
         PoseStreamSpec("simulated", "SLAM simulator: smooth drift, tracking noise, slips, lost tracking, 3 Hz back-end corrections and loop closures", _make_simulated),
+        PoseStreamSpec("slam", "online RGB-D SLAM (ORB + RANSAC + dense odometry, chunks, loop closures), computed as frames arrive", _make_slam),
     ]
 
 
