@@ -36,7 +36,8 @@ def test_ransac_recovers_a_known_transform_with_half_outliers(seed):
     Q = P @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.005, (n, 3))
     outlier = rng.permutation(n) < n // 2  # exactly 50 %
     Q[outlier] = rng.uniform(-3, 3, (outlier.sum(), 3)) + [0, 0, 3]
-    fit = ransac_rigid(P, Q, 0.04, iterations=128, rng=np.random.default_rng(seed))
+    # one batch of 128 samples: 99 % confidence at 50 % inliers needs 35 (no second batch to lean on)
+    fit = ransac_rigid(P, Q, 0.04, iterations=128, rng=np.random.default_rng(seed), max_iterations=128)
     assert fit is not None
     dt, dr = relative_motion(fit.transform, T)
     assert dt < 0.005 and dr < 0.2

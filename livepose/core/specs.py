@@ -48,7 +48,9 @@ class PoseStreamSpec:
         name: the ``posestream.name`` value (``static``, ``simulated``, ``livepose``).
         description: one line.
         make: ``make(cfg, dataset)`` returns a
-            :class:`livepose.core.posestream.stream.PoseStream` for that dataset.
+            :class:`livepose.core.posestream.stream.PoseStream` for that dataset, or an
+            :class:`livepose.core.posestream.online.OnlinePoseStream` (a PoseStream computed
+            step by step as the frames arrive; ``livepose run`` steps it, ``posestream=slam``).
     """
 
     name: str
