@@ -20,7 +20,7 @@ dense_max_correction_m: 0.05   # a dense result further than this from the spars
 dense_max_correction_deg: 3.0
 # chunks and keyframes
 chunk_size: 11             # frames per chunk; consecutive chunks share one frame (the next keyframe)
-local_pairs: true          # also fit each chunk frame to the chunk's keyframe
+local_pairs: 2             # also fit every 2nd chunk frame (and the last) to the chunk's keyframe; 1: all, 0: none
 recent_keyframes: 2        # loop-closure candidates: the recent keyframes ...
 nearby_keyframes: 3        # ... the nearest ones by the current estimate ...
 nearby_radius_m: 2.0

@@ -28,7 +28,7 @@ __all__ = ["ALGORITHM_VERSION", "cache_key", "cache_path", "load_cached", "store
 log = logging.getLogger("livepose.slam")
 
 #: bumped whenever the SLAM's output for the same settings changes
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 2
 CACHE_FORMAT = "livepose-slam-cache-1"
 #: files fingerprinted below a dataset root (stat only: size and modification time)
 MAX_FINGERPRINT_FILES = 200_000

@@ -39,7 +39,7 @@ class SlamSettings:
     dense_max_correction_deg: float = 3.0
     # chunks (local optimisation) and keyframes
     chunk_size: int = 11
-    local_pairs: bool = True  # also match each chunk frame to the chunk's keyframe and to the frame two back
+    local_pairs: int = 2  # fit every 2nd chunk frame (and the last) to the chunk's keyframe; 1: every frame, 0: none
     # keyframe candidates for loop closure, each bounded
     recent_keyframes: int = 2
     nearby_keyframes: int = 3
@@ -62,7 +62,7 @@ class SlamSettings:
 
 
 _POSITIVE_INT = ("n_features", "max_width", "ransac_iterations", "min_inliers", "dense_width", "loop_min_inliers")
-_NON_NEGATIVE_INT = ("recent_keyframes", "nearby_keyframes", "similar_keyframes", "recover_lost", "reinit_after", "seed")
+_NON_NEGATIVE_INT = ("local_pairs", "recent_keyframes", "nearby_keyframes", "similar_keyframes", "recover_lost", "reinit_after", "seed")
 _POSITIVE_FLOAT = ("depth_max_m", "ransac_threshold_m", "dense_max_correction_m", "dense_max_correction_deg",
                    "nearby_radius_m", "nearby_angle_deg", "loop_prune_m")
 _NON_NEGATIVE_FLOAT = ("depth_min_m", "reissue_m", "reissue_deg")

@@ -367,8 +367,7 @@ class SlamSystem:
             self._attach(index, ref, reg.transform)
             self.chunk_edges.append(self._edge(ref, index, reg, tag="track"))
             self.chunk.append(index)
-            if self.s.local_pairs:
-                self._local_pairs(index, exclude=ref)
+            self._local_pairs(index, exclude=ref)
             return
         # relocalised against a frame outside the open chunk: close it and start a new one here
         if len(self.chunk) >= 2:
@@ -383,9 +382,12 @@ class SlamSystem:
         self._recovered_now = True
 
     def _local_pairs(self, index: int, exclude: int) -> None:
-        """An extra fit inside the chunk: the new frame to the chunk's keyframe."""
+        """An extra fit inside the chunk: the new frame to the chunk's keyframe (every
+        ``local_pairs``-th frame, and the chunk's last, which becomes the next keyframe)."""
         kf = self.chunk[0]
-        if kf in (exclude, index):
+        position = len(self.chunk) - 1
+        every = self.s.local_pairs
+        if kf in (exclude, index) or not every or (position % every and position != self.s.chunk_size - 1):
             return
         reg = self._register(self.features[index], self.features[kf], self.s.min_inliers)
         if reg is None:
