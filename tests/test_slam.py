@@ -196,6 +196,8 @@ def test_a_dataset_without_depth_is_a_clear_error():
     ("depth_min_m", 9.0, "depth_min_m .* must be below posestream.depth_max_m"),
     ("cache", "sometimes", "posestream.cache: expected true or false"),
     ("chunk_sise", 11, "unknown keys \\['chunk_sise'\\]"),
+    ("n_features", 10**9, "posestream.n_features: expected at most 100000"),
+    ("local_pairs", True, "posestream.local_pairs: expected an integer"),
 ])
 def test_bad_settings_are_named(key, value, match):
     with pytest.raises(ConfigError, match=match):

@@ -83,7 +83,7 @@ def test_run_sees_each_estimate_when_it_is_issued(tmp_path, monkeypatch):
 
 def test_posestream_write_slam(tmp_path, capsys):
     out = tmp_path / "slam.txt"
-    rc = main(["posestream", "write", "posestream=slam", *SHORT[:1], "dataset.n_frames=24", *SHORT[1:],
+    rc = main(["posestream", "write", "posestream=slam", "dataset.n_frames=24", *SHORT[1:],
                f"posestream.cache_dir={tmp_path / 'cache'}", f"posestream.out={out}"])
     assert rc == 0
     captured = capsys.readouterr()

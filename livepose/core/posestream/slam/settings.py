@@ -66,6 +66,9 @@ _NON_NEGATIVE_INT = ("local_pairs", "recent_keyframes", "nearby_keyframes", "sim
 _POSITIVE_FLOAT = ("depth_max_m", "ransac_threshold_m", "dense_max_correction_m", "dense_max_correction_deg",
                    "nearby_radius_m", "nearby_angle_deg", "loop_prune_m")
 _NON_NEGATIVE_FLOAT = ("depth_min_m", "reissue_m", "reissue_deg")
+#: sanity bounds (a value above them is a typo, and would only make the SLAM crawl or exhaust memory)
+_AT_MOST = {"ransac_iterations": 100_000, "n_features": 100_000, "chunk_size": 1000, "dense_width": 4096,
+            "max_width": 16384, "recover_lost": 10_000}
 
 
 def settings_from_config(cfg: Mapping[str, Any]) -> SlamSettings:
@@ -107,8 +110,9 @@ def settings_from_config(cfg: Mapping[str, Any]) -> SlamSettings:
     s = SlamSettings(**values)
     if s.depth_min_m >= s.depth_max_m:
         raise ConfigError(f"posestream.depth_min_m ({s.depth_min_m}) must be below posestream.depth_max_m ({s.depth_max_m})")
-    if s.ransac_iterations > 100_000:
-        raise ConfigError(f"posestream.ransac_iterations: expected at most 100000, got {s.ransac_iterations}")
+    for key, most in _AT_MOST.items():
+        if getattr(s, key) > most:
+            raise ConfigError(f"posestream.{key}: expected at most {most}, got {getattr(s, key)}")
     if s.similar_min > 1.0:
         raise ConfigError(f"posestream.similar_min: a correlation, expected at most 1, got {s.similar_min}")
     return s

@@ -92,6 +92,13 @@ class _SmallViews:
         self.K: Optional[np.ndarray] = None
         self.size: Optional[tuple[int, int]] = None
         self._o3d = None
+        if settings.dense:  # import now (a second or so), not inside the first frame's step
+            import open3d as o3d
+            import open3d.core as o3c
+
+            odo = o3d.t.pipelines.odometry
+            self._o3d = (o3d, o3c)
+            self._criteria = [odo.OdometryConvergenceCriteria(10), odo.OdometryConvergenceCriteria(5)]
 
     def view(self, gray: np.ndarray, depth: np.ndarray, K: np.ndarray) -> SmallView:
         import cv2
@@ -120,14 +127,10 @@ class _SmallViews:
         """The dense fit of src to dst started from T, or None when it fails or strays from T."""
         s = self.settings
         if self._o3d is None:
-            import open3d as o3d
-            import open3d.core as o3c
-
-            odo = o3d.t.pipelines.odometry
-            self._o3d = (o3d, o3c)
-            self._criteria = [odo.OdometryConvergenceCriteria(10), odo.OdometryConvergenceCriteria(5)]
-            self._Kt = o3c.Tensor(self.K)
+            return None  # dense odometry is off
         o3d, o3c = self._o3d
+        if getattr(self, "_Kt", None) is None:
+            self._Kt = o3c.Tensor(self.K)
         try:
             res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
                 self._rgbd(src), self._rgbd(dst), self._Kt, o3c.Tensor(T), 1.0, s.depth_max_m, self._criteria,
@@ -175,10 +178,12 @@ class SlamSystem:
         self.chunk_edges: list[Edge] = []
         self.prev: Optional[int] = None  # last tracked frame
         self.prev_view: Optional[SmallView] = None
-        self.verifications: list[tuple] = []  # (src, dst, kind, inliers, agreement, overlap, accepted)
+        # every dense verification of a keyframe match: (src, dst, kind, inliers, depth agreement, overlap, grey NCC,
+        # accepted, transform); for diagnostics
+        self.verifications: list[tuple] = []
+        self._view: Optional[SmallView] = None  # the frame being processed
         self.lost_buffer: list[int] = []
         self.lost_run = 0
-        self.n_loops = 0
         self.n_lost = 0
         self.n_dense_accepted = 0
         self.n_reinit = 0
@@ -317,7 +322,7 @@ class SlamSystem:
     def _tracked(self, index: int, feats: FrameFeatures, view: SmallView) -> None:
         """Bookkeeping for a frame that has a pose: it becomes the tracking reference."""
         self.features[index] = feats
-        if self.prev is not None and self.prev not in self.chunk and self.prev not in self.keyframes:
+        if self.prev is not None and self.prev not in self.chunk and self.prev not in self.graph.poses:
             self.features.pop(self.prev, None)
         self.prev, self.prev_view = index, view
         self.lost_run = 0
