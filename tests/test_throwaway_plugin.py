@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import textwrap
 
 import pytest
@@ -74,6 +75,7 @@ def throwaway_plugin(tmp_path, monkeypatch):
     (conf / "throwaway.yaml").write_text("# the throwaway plugin's method\nname: throwaway\nvoxel_size: 0.08\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("LIVEPOSE_PLUGINS", "throwaway_plugin")
+    monkeypatch.delitem(sys.modules, "throwaway_plugin", raising=False)  # this test's copy, not an earlier one
     plugins.reset_plugin_manager()
     yield tmp_path
     plugins.reset_plugin_manager()
@@ -103,3 +105,15 @@ def test_livepose_run_runs_the_throwaway_method_end_to_end(throwaway_plugin, cap
     for name in ("checkpoints.csv", "events.jsonl", "mesh_final.ply", "gt_final.ply", "livepose.log"):
         assert (run_dir / name).is_file(), name
     assert "throwaway" in capsys.readouterr().out  # the one-row table
+
+
+def test_a_misspelt_key_of_the_plugins_method_is_refused(throwaway_plugin):
+    """The plugin's yaml is the reference of its node's keys (core/method_keys.py)."""
+    from livepose.core.config import compose
+    from livepose.core.errors import ConfigError
+    from livepose.core.method_keys import check_method_keys, method_yaml
+
+    assert method_yaml("throwaway") == throwaway_plugin / "throwaway_configs" / "method" / "throwaway.yaml"
+    check_method_keys(compose("run", ["method=throwaway"]).method)
+    with pytest.raises(ConfigError, match=r"method=throwaway .*unknown key voxel_sise; valid keys: name, voxel_size"):
+        check_method_keys(compose("run", ["method=throwaway", "+method.voxel_sise=0.02"]).method)

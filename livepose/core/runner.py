@@ -40,6 +40,7 @@ from livepose.core.callbacks import BundleChange, RunCallback, RunContext, StepF
 from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError, DataFormatError, LiveposeError, OutputError
 from livepose.core.scheduler import Event, LazyFrame, OnlineSession, make_strategy
+from livepose.core.method_keys import check_method_keys
 from livepose.core.validation import check_keys, node_from_config, setting
 
 __all__ = ["run_online", "run_settings", "RunSettings", "RunFolder", "CHECKPOINT_FILE", "METRICS_FILE", "METRIC_KEYS",
@@ -390,6 +391,7 @@ def _setup(cfg: Any, settings: RunSettings) -> _Setup:
     raw_dataset = dataset
     dataset, stream = _align_gravity(settings.align_gravity, method_spec, dataset, stream)
     strategy = make_strategy(get(cfg, "strategy"))
+    check_method_keys(get(cfg, "method"))  # a misspelt +method.<key> names itself (core/method_keys.py)
     parts = _plugin_step("method", method_name, lambda: method_spec.build(get(cfg, "method")))
     parts.info.setdefault("name", method_name)
     session = _plugin_step("method", method_name, lambda: OnlineSession(parts, strategy, get(cfg, "filter")))

@@ -54,6 +54,9 @@ def main(argv: list[str]) -> int:
     def task(cfg) -> None:
         try:
             spec = check_trainable(str(cfg.method.name))
+            from livepose.core.method_keys import check_method_keys
+
+            check_method_keys(cfg.method)  # a misspelt +method.<key> names itself
             outcome["result"] = spec.train(cfg)
         except LiveposeError as exc:  # hydra would swallow it; re-raised below
             outcome["error"] = exc
