@@ -41,27 +41,65 @@ def _write_run(d: Path, strategy: str, scene: str = "hololens-000", scale: float
     return d
 
 
-def test_format_table_has_the_paper_layout_and_bolds_the_best_per_method():
+def test_format_table_has_the_paper_layout_and_marks_best_and_second_per_method():
     rows = [{**BASE, "strategy": s, **dict(zip(KEYS, v))} for s, v in STRATS.items()]
     rows.append({**BASE, "method": "other", "strategy": "deintegrate", **dict(zip(KEYS, STRATS["no_updates"]))})
+    rows.append({**BASE, "strategy": "perfect_deintegrate", **dict(zip(KEYS, STRATS["deintegrate"]))})
     text = format_table(rows)
     lines = text.splitlines()
     assert lines[0].split("|")[1:-1] == [
         " Base method ", " Integration ", " Strategy ", " Acc↓ ", " Comp↓ ", " Chamfer↓ ", " Prec↑ ", " Recall↑ ", " F-score↑ ", " Latency new (ms) ", " Latency update (ms) "
     ]
-    body = {line.split("|")[3].strip(): line for line in lines[2:6]}  # the rgbd rows
+    body = {line.split("|")[3].strip(): line for line in lines[2:7]}  # the rgbd rows
     de = body["De-integration"]
-    assert "**0.596**" in de and "**0.105**" in de and "**0.060**" in de  # best fscore, chamfer, acc (tie with from_scratch)
-    assert "**0.060**" in body["From scratch"]  # the tie is bold on both rows
-    assert "**" not in body["No updates"]
-    assert "| 900 |" in body["From scratch"]  # latency: whole ms, not bold
-    # a method with a single row has nothing to compare: no bold
+    assert "**0.596**" in de and "**0.105**" in de and "**0.060**" in de  # best fscore, chamfer, acc among online rows
+    re_ = body["Re-integration"]
+    assert "<u>0.495</u>" in re_ and "<u>0.130</u>" in re_ and "<u>0.080</u>" in re_  # second best underlined
+    assert "**" not in body["No updates"] and "<u>" not in body["No updates"]
+    # the references are set apart: labelled, after the online rows, never marked (from scratch ties acc here)
+    assert "**" not in body["From scratch (reference)"] and "<u>" not in body["From scratch (reference)"]
+    assert "**" not in body["Perfect de-integration (reference)"]
+    assert "| 900 |" in body["From scratch (reference)"]  # latency: whole ms, not marked
+    # a method with a single row has nothing to compare: no marks
     other = [line for line in lines if "other" in line]
-    assert len(other) == 1 and "**" not in other[0]
-    # rows follow the paper's strategy order; the method name only on its first row
-    strategies = [line.split("|")[3].strip() for line in lines[2:6]]
-    assert strategies == ["No updates", "Re-integration", "De-integration", "From scratch"]
-    assert [line.split("|")[1].strip() for line in lines[2:6]] == ["rgbd", "", "", ""]
+    assert len(other) == 1 and "**" not in other[0] and "<u>" not in other[0]
+    # online rows in the paper's strategy order, then the references; the method name only on its first row
+    strategies = [line.split("|")[3].strip() for line in lines[2:7]]
+    assert strategies == ["No updates", "Re-integration", "De-integration", "From scratch (reference)",
+                          "Perfect de-integration (reference)"]
+    assert [line.split("|")[1].strip() for line in lines[2:7]] == ["rgbd", "", "", "", ""]
+
+
+def test_ties_as_printed_share_a_mark_and_the_second_is_the_next_value():
+    rows = [{"method": "m", "strategy": s, "fscore": f} for s, f in
+            (("no_updates", 0.5001), ("reintegrate", 0.4998), ("deintegrate", 0.4))]
+    body = format_table(rows).splitlines()[2:]
+    assert "**0.500**" in body[0] and "**0.500**" in body[1]  # equal as printed: both best
+    assert "<u>0.400</u>" in body[2]
+
+
+def test_table2_layout_letters_rows_and_ranks_every_row_per_method():
+    nr = {"integration": "Non-linear (features)", "latency_new_ms": 211.0}
+    rows = [
+        {**nr, "method": "neuralrecon", "strategy": "deintegrate", "fscore": 0.577, "latency_update_ms": 426.0},
+        {**nr, "method": "neuralrecon", "strategy": "from_scratch", "fscore": 0.581, "latency_update_ms": 5487.0},
+        {**nr, "method": "neuralrecon", "strategy": "from_scratch", "variant": "weights=static.pt", "fscore": 0.544,
+         "latency_update_ms": 4724.0},
+        {"method": "deepvideomvs", "strategy": "deintegrate", "fscore": 0.554, "latency_new_ms": 1031.0, "latency_update_ms": 287.0},
+        {"method": "deepvideomvs", "strategy": "deintegrate", "variant": "recompute_depth_on_update=true", "fscore": 0.545,
+         "latency_new_ms": 1031.0, "latency_update_ms": 1233.0},
+    ]
+    lines = format_table(rows, table=2).splitlines()
+    assert lines[0].split("|")[1:-1] == ["  ", " Method ", " F-score↑ ", " Latency new (ms) ", " Latency update (ms) "]
+    assert "**neuralrecon** (Non-linear (features))" in lines[2]
+    assert lines[3].startswith("| (a) | De-integration | <u>0.577</u> | 211 | 426 |")
+    assert lines[4].startswith("| (b) | From scratch | **0.581** |")  # the upper bound competes in Table 2
+    assert lines[5].startswith("| (c) | From scratch [weights=static.pt] | 0.544 |")
+    assert "**deepvideomvs**" in lines[6]
+    assert lines[7].startswith("| (d) | De-integration | **0.554** | 1,031 | 287 |")
+    assert lines[8].startswith("| (e) | De-integration [recompute_depth_on_update=true] | <u>0.545</u> |")
+    with pytest.raises(ValueError, match="expected 1 or 2"):
+        format_table(rows, table=3)
 
 
 def test_missing_values_print_as_a_dash():
@@ -121,6 +159,21 @@ def test_report_on_a_multirun_dir_writes_table_csv_and_plot(tmp_path, capsys):
     assert float(rows[2]["fscore"]) == pytest.approx(0.596)
     png = multi / "fscore_over_time.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_report_table_2_writes_the_ablation_layout(tmp_path, capsys):
+    multi = tmp_path / "multirun"
+    for i, s in enumerate(STRATS):
+        _write_run(multi / f"{i}_rgbd_{s}", s)
+    assert cli(["report", str(multi), "--table", "2"]) == 0
+    md = (multi / "table.md").read_text()
+    assert "| | **rgbd** (Linear (TSDF)) |" in md
+    assert "| (c) | De-integration | **0.596** | 105 | 180 |" in md and "| (d) | From scratch | <u>0.586</u> |" in md
+    assert "Acc" not in md  # Table 2 has F-score and latencies only
+    with pytest.raises(SystemExit) as exc:  # argparse: a usage error naming the choices
+        cli(["report", str(multi), "--table", "3"])
+    assert exc.value.code == 2
+    assert "invalid choice: 3" in capsys.readouterr().err
 
 
 def test_report_averages_over_scenes_and_writes_to_out(tmp_path):

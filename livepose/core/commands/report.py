@@ -6,8 +6,11 @@ Reads every metrics.json under the given run or multirun directories and writes,
 - table.md and table.csv: one row per (method, integration, strategy) and config
   variant (runs whose result-shaping settings differ, e.g. other weights or another
   ``filter.update_threshold_m``, are rows of their own, labelled with the settings that
-  differ), each metric the mean over scenes (runs of one scene are averaged first), best
-  per method in bold; column Scenes counts the scenes averaged ("1 of 2": a scene with
+  differ), each metric the mean over scenes (runs of one scene are averaged first); per
+  method the best value bold and the second underlined, among the online strategies
+  (from scratch and perfect de-integration are reference rows, set apart and not
+  ranked); ``--table 2``: the paper's Table 2 layout instead (lettered rows, F-score and
+  latencies, every row ranked); column Scenes counts the scenes averaged ("1 of 2": a scene with
   null metrics, named below the table, is counted but not averaged);
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
   strategy, one panel per method and scene, update events (events.jsonl) marked.
@@ -117,6 +120,9 @@ def table_note(rows: Sequence[dict], n_runs: int) -> str:
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="livepose report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dirs", nargs="+", help="run or multirun directories (searched recursively for metrics.json)")
+    parser.add_argument("--table", type=int, choices=(1, 2), default=1,
+                        help="1: the paper's Table 1 layout (all metrics, online strategies ranked, references apart); "
+                             "2: its Table 2 layout (lettered rows per method: F-score and latencies, all rows ranked)")
     parser.add_argument("--out", default=None, help="where to write table.md, table.csv, fscore_over_time.png (default: the first DIR)")
     args = parser.parse_args(argv)
     runs = find_runs(args.dirs)
@@ -125,7 +131,7 @@ def main(argv: list[str]) -> int:
         out = out.parent
     ensure_dir(out)
     rows = aggregate_rows([r.metrics for r in runs])
-    table = format_table(rows)
+    table = format_table(rows, table=args.table)
     note = table_note(rows, len(runs))
     write_text(out / "table.md", f"{table}\n\n{note}\n")
     write_csv(rows, out / "table.csv")

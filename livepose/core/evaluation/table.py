@@ -1,4 +1,4 @@
-"""The paper's Table 1 from run metrics: one row per (method, strategy, config variant), best per method in bold.
+"""The paper's Tables 1 and 2 from run metrics: a row per (method, strategy, config variant), best bold, second underlined.
 
 Rows never average what differs: runs whose result-shaping config values differ (from
 metrics.json's ``fingerprint_inputs``) are rows of their own, labelled with what differs;
@@ -13,7 +13,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from livepose.core.evaluation.metrics import METRIC_KEYS
 
-__all__ = ["COLUMNS", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records", "variant_labels", "run_inputs",
+__all__ = ["COLUMNS", "TABLE2_COLUMNS", "REFERENCE_STRATEGIES", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records", "variant_labels", "run_inputs",
            "scenes_cell"]
 
 #: (header, key, better) of the Table 1 columns; better is "min", "max" or None (not ranked)
@@ -223,30 +223,96 @@ def table_records(rows: Sequence[dict[str, Any]]) -> list[list[str]]:
     return out
 
 
-def format_table(rows: Sequence[dict[str, Any]]) -> str:
-    """A markdown table in the layout of the paper's Table 1.
+#: strategies that are references (upper bounds), not online strategies: Table 1 sets them
+#: apart below a method's online rows and does not rank them (the paper's Table 1 has none;
+#: its Table 2 ranks from scratch beside learned de-integration, and so does ``table=2``)
+REFERENCE_STRATEGIES = ("from_scratch", "perfect_deintegrate")
 
-    ``rows``: dicts with method, integration, strategy, acc, comp, chamfer, prec, recall,
-    fscore, latency_new_ms, latency_update_ms (metrics.json contents or
-    :func:`aggregate_rows` output; missing values print as "–"). Rows of the same method
-    are kept together; within a method of two rows or more the best value of each metric
-    column is bold (values equal as printed all bold). Method and integration are printed on the first row
-    of each method only, as the paper's merged cells are.
+#: (header, key, better) of the paper's Table 2 (the ablation layout): a row label, F-score, latencies
+TABLE2_COLUMNS: tuple[tuple[str, str, Optional[str]], ...] = (
+    ("", "letter", None),
+    ("Method", "strategy", None),
+    ("F-score↑", "fscore", "max"),
+    ("Latency new (ms)", "latency_new_ms", None),
+    ("Latency update (ms)", "latency_update_ms", None),
+)
+
+
+def _ranks(group: Sequence[dict[str, Any]], columns) -> dict[tuple[int, str], int]:
+    """(row id, key) -> 1 (best) or 2 (second best) per ranked column; ties as printed share a rank.
+
+    Nothing is ranked in a group of fewer than two rows; a second best exists only when at
+    least two distinct printed values do.
     """
+    out: dict[tuple[int, str], int] = {}
+    if len(group) < 2:
+        return out
+    for _, key, better in columns:
+        if better is None:
+            continue
+        printed = {}
+        for r in group:
+            v = _number(r.get(key))
+            if v is not None:
+                printed.setdefault(_cell(key, v), v)
+        order = sorted(printed, key=lambda text: printed[text], reverse=(better == "max"))
+        for r in group:
+            v = _number(r.get(key))
+            if v is None:
+                continue
+            text = _cell(key, v)
+            if order and text == order[0]:
+                out[(id(r), key)] = 1
+            elif len(order) > 1 and text == order[1]:
+                out[(id(r), key)] = 2
+    return out
+
+
+def _marked(text: str, rank: Optional[int]) -> str:
+    """Bold for the best, underlined for the second best (the paper's first / second cells)."""
+    if rank == 1:
+        return f"**{text}**"
+    if rank == 2:
+        return f"<u>{text}</u>"
+    return text
+
+
+def _ordered(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[dict[str, Any]]]:
     method_order = list(OrderedDict.fromkeys(str(r.get("method", "?")) for r in rows))
     ordered = sorted(rows, key=lambda r: (method_order.index(str(r.get("method", "?"))), _strategy_order(str(r.get("strategy", ""))),
                                           str(r.get("variant") or "")))
-    best: dict[tuple[str, str], float] = {}
+    return method_order, ordered
+
+
+def format_table(rows: Sequence[dict[str, Any]], table: int = 1) -> str:
+    """A markdown table in the layout of the paper's Table 1 (``table=1``) or Table 2 (``table=2``).
+
+    ``rows``: dicts with method, integration, strategy, acc, comp, chamfer, prec, recall,
+    fscore, latency_new_ms, latency_update_ms (metrics.json contents or
+    :func:`aggregate_rows` output; missing values print as "–").
+
+    Table 1: rows of the same method are kept together, the online strategies first; per
+    method and metric column the best value is bold and the second best underlined
+    (``<u>..</u>``), among the online rows only (values equal as printed share the mark).
+    The reference rows (:data:`REFERENCE_STRATEGIES`: from scratch, perfect de-integration)
+    follow, labelled "(reference)" and never marked. Method and integration are printed
+    on the first row of each method only, as the paper's merged cells are.
+
+    Table 2: a heading row per method, then one lettered row per (strategy, variant) with
+    F-score and latencies; within each method the best F-score is bold and the second
+    underlined, every row competing (the paper's (b) from scratch is the upper bound there).
+    """
+    if table == 2:
+        return _format_table2(rows)
+    if table != 1:
+        raise ValueError(f"table: expected 1 or 2, got {table!r}")
+    method_order, ordered = _ordered(rows)
+    online = [r for r in ordered if str(r.get("strategy", "")) not in REFERENCE_STRATEGIES]
+    reference = [r for r in ordered if str(r.get("strategy", "")) in REFERENCE_STRATEGIES]
+    ranks: dict[tuple[int, str], int] = {}
     for method in method_order:
-        group = [r for r in ordered if str(r.get("method", "?")) == method]
-        if len(group) < 2:
-            continue
-        for _, key, better in COLUMNS:
-            if better is None:
-                continue
-            vals = [v for v in (_number(r.get(key)) for r in group) if v is not None]
-            if vals:
-                best[(method, key)] = min(vals) if better == "min" else max(vals)
+        ranks.update(_ranks([r for r in online if str(r.get("method", "?")) == method], COLUMNS))
+    ordered = [r for m in method_order for part in (online, reference) for r in part if str(r.get("method", "?")) == m]
     columns = _columns(rows)
     lines = ["| " + " | ".join(h for h, _, _ in columns) + " |"]
     lines.append("|" + "|".join(":--" if better is None and not key.startswith(("latency", "n_scenes")) else "--:"
@@ -254,16 +320,43 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     previous = None
     for r in ordered:
         method = str(r.get("method", "?"))
+        is_reference = str(r.get("strategy", "")) in REFERENCE_STRATEGIES
         cells = []
         for _, key, better in columns:
             text = scenes_cell(r) if key == "n_scenes" else _cell(key, r.get(key), str(r.get("variant") or ""))
             if key in ("method", "integration") and method == previous:
                 text = ""
-            b = best.get((method, key))
-            v = _number(r.get(key))
-            if b is not None and v is not None and _cell(key, v) == _cell(key, b):  # ties as printed
-                text = f"**{text}**"
-            cells.append(text)
+            if key == "strategy" and is_reference:
+                text = f"{text} (reference)"
+            cells.append(_marked(text, ranks.get((id(r), key))))
         lines.append("| " + " | ".join(cells) + " |")
         previous = method
+    return "\n".join(lines)
+
+
+def _format_table2(rows: Sequence[dict[str, Any]]) -> str:
+    method_order, ordered = _ordered(rows)
+    with_scenes = any("n_scenes" in r for r in rows)
+    columns = (*TABLE2_COLUMNS, ("Scenes", "n_scenes", None)) if with_scenes else TABLE2_COLUMNS
+    lines = ["| " + " | ".join(h for h, _, _ in columns) + " |"]
+    lines.append("|" + "|".join(":--" if key in ("letter", "strategy") else "--:" for _, key, _ in columns) + "|")
+    letter = 0
+    for method in method_order:
+        group = [r for r in ordered if str(r.get("method", "?")) == method]
+        ranks = _ranks(group, columns)
+        integration = next((str(r.get("integration")) for r in group if r.get("integration")), "")
+        heading = f"**{method}**" + (f" ({integration})" if integration else "")
+        lines.append("| | " + heading + " |" + " |" * (len(columns) - 2))
+        for r in group:
+            cells = []
+            for _, key, _ in columns:
+                if key == "letter":
+                    text = f"({chr(ord('a') + letter)})" if letter < 26 else f"({letter + 1})"
+                elif key == "n_scenes":
+                    text = scenes_cell(r)
+                else:
+                    text = _cell(key, r.get(key), str(r.get("variant") or ""))
+                cells.append(_marked(text, ranks.get((id(r), key))))
+            lines.append("| " + " | ".join(cells) + " |")
+            letter += 1
     return "\n".join(lines)
