@@ -117,3 +117,21 @@ def test_a_misspelt_key_of_the_plugins_method_is_refused(throwaway_plugin):
     check_method_keys(compose("run", ["method=throwaway"]).method)
     with pytest.raises(ConfigError, match=r"method=throwaway .*unknown key voxel_sise; valid keys: name, voxel_size"):
         check_method_keys(compose("run", ["method=throwaway", "+method.voxel_sise=0.02"]).method)
+
+
+def test_cfg_job_works_with_overrides_when_a_plugin_ships_configs(throwaway_plugin, capsys):
+    """The plugin's folder joins the search path through Hydra's SearchPathPlugin, not appended overrides."""
+    assert cli.main(["run", "method=throwaway", "method.voxel_size=0.1", "--cfg", "job"]) == 0
+    out = capsys.readouterr().out
+    assert "name: throwaway" in out and "voxel_size: 0.1" in out and "searchpath" not in out
+
+
+def test_the_search_path_plugin_is_found_by_hydra_and_adds_the_folder(throwaway_plugin):
+    from hydra.core.plugins import Plugins
+    from hydra.plugins.search_path_plugin import SearchPathPlugin
+
+    found = [p.__name__ for p in Plugins.instance().discover(SearchPathPlugin)]
+    assert "LiveposeSearchPathPlugin" in found
+    from livepose.core.config import compose
+
+    assert compose("run", ["method=throwaway"]).method.voxel_size == 0.08  # found through the plugin's folder

@@ -1,4 +1,9 @@
-"""Hydra glue: compose livepose's configs (plus plugins' folders) from any subcommand."""
+"""Hydra glue: compose livepose's configs from any subcommand.
+
+Plugins' config folders (``register_config_dirs``) join Hydra's search path through the
+search-path plugin ``hydra_plugins/livepose_searchpath`` (Hydra's own mechanism), never as
+extra command-line overrides.
+"""
 
 from __future__ import annotations
 
@@ -9,15 +14,6 @@ from omegaconf import DictConfig, OmegaConf
 
 CONFIG_MODULE = "livepose.configs"
 VERSION_BASE = "1.3"
-
-
-def _searchpath_override(overrides: Sequence[str]) -> list[str]:
-    from livepose.core.plugins import config_dirs
-
-    dirs = config_dirs()
-    if not dirs or any(o.startswith("hydra.searchpath") for o in overrides):
-        return list(overrides)
-    return [*overrides, "hydra.searchpath=[" + ",".join(dirs) + "]"]
 
 
 def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConfig:
@@ -37,7 +33,7 @@ def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConf
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module=CONFIG_MODULE, version_base=VERSION_BASE):
-            cfg = hydra_compose(config_name=config_name, overrides=_searchpath_override(overrides), return_hydra_config=False)
+            cfg = hydra_compose(config_name=config_name, overrides=list(overrides), return_hydra_config=False)
     except (HydraException, OmegaConfBaseException) as exc:
         raise ConfigError(f"overrides {list(overrides)}: {str(exc).strip()}") from None
     return cfg
@@ -61,7 +57,7 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
     from livepose.core.errors import ConfigError, OutputError
 
     old_argv, old_full = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
-    sys.argv = [prog, *_searchpath_override(list(argv))]
+    sys.argv = [prog, *argv]
     os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         decorated = hydra.main(config_path="pkg://" + CONFIG_MODULE, config_name=config_name, version_base=VERSION_BASE)(task)
