@@ -50,3 +50,29 @@ def test_method_spec_rejects_bad_names():
         MethodSpec(name="Bad Name", description="x", build=lambda cfg: None)
     with pytest.raises(ValueError, match="deintegration"):
         MethodSpec(name="ok", description="x", build=lambda cfg: None, deintegration="maybe")
+
+
+def test_registry_hooks_run_once_through_pluggy_and_are_traced(monkeypatch, capsys):
+    calls = []
+    spec = MethodSpec(name="counted", description="test", build=lambda cfg: None)
+
+    class Counted:
+        @hookimpl
+        def register_methods(self):
+            calls.append(1)
+            return [spec]
+
+    monkeypatch.setenv("LIVEPOSE_TRACE_PLUGINS", "1")
+    plugins.reset_plugin_manager()
+    try:
+        plugins.register_plugin(Counted(), name="counted-plugin")
+        for _ in range(3):
+            assert plugins.get_method("counted") is spec
+        assert plugins.registry("method")["counted"].plugin == "counted-plugin"
+        assert len(calls) == 1  # cached after the first lookup
+        err = capsys.readouterr().err
+        assert "hook register_methods -> ['counted-plugin']" in err  # the call went through pm.hook (traced)
+        plugins.unregister_plugin("counted-plugin")
+        assert "counted" not in plugins.registry("method")  # the cache follows (un)registration
+    finally:
+        plugins.reset_plugin_manager()

@@ -23,6 +23,8 @@ from livepose.core.errors import DuplicateNameError, PluginError, UnknownNameErr
 ENTRY_POINT_GROUP = "livepose"
 
 _pm: Optional[pluggy.PluginManager] = None
+#: what each registry hook returned, per kind (and the config dirs), built once per manager
+_cache: dict[str, Any] = {}
 
 
 def _make_manager() -> pluggy.PluginManager:
@@ -60,6 +62,7 @@ def reset_plugin_manager() -> None:
     """Forget the manager so the next lookup rediscovers plugins (tests use this)."""
     global _pm
     _pm = None
+    _cache.clear()
 
 
 def register_plugin(plugin: Any, name: Optional[str] = None) -> str:
@@ -67,6 +70,7 @@ def register_plugin(plugin: Any, name: Optional[str] = None) -> str:
     pm = get_plugin_manager()
     registered = pm.register(plugin, name=name)
     pm.check_pending()
+    _cache.clear()
     return registered
 
 
@@ -75,6 +79,7 @@ def unregister_plugin(name: str) -> None:
     plugin = pm.get_plugin(name)
     if plugin is not None:
         pm.unregister(plugin)
+        _cache.clear()
 
 
 # ----------------------------------------------------------------------------- registries
@@ -97,19 +102,41 @@ def _plugin_name(pm: pluggy.PluginManager, plugin: Any) -> str:
     return pm.get_name(plugin) or repr(plugin)
 
 
+def _results_by_plugin(hook_name: str) -> list[tuple[str, Any]]:
+    """``(plugin name, result)`` of every implementation of ``hook_name``, in registration order.
+
+    Each implementation is called once per manager, through pluggy's hook caller (a subset
+    holding only its plugin), so ``LIVEPOSE_TRACE_PLUGINS`` and any hook monitor see the
+    call and the result keeps its owner for messages. Later lookups use the cache.
+    """
+    key = f"hook:{hook_name}"
+    if key in _cache:
+        return _cache[key]
+    pm = get_plugin_manager()
+    hook = getattr(pm.hook, hook_name)
+    out = []
+    plugins = pm.get_plugins()
+    for impl in reversed(hook.get_hookimpls()):  # registration order
+        others = [p for p in plugins if p is not impl.plugin]
+        results = pm.subset_hook_caller(hook_name, remove_plugins=others)()
+        out.append((_plugin_name(pm, impl.plugin), results[0] if results else None))
+    _cache[key] = out
+    return out
+
+
 def registry(kind: str) -> dict[str, Registered]:
     """Every registered spec of ``kind`` (method, dataset, posestream, strategy) by name.
 
+    The hooks run once per process (:func:`_results_by_plugin`); the registry is cached.
     Raises :class:`DuplicateNameError` naming both plugins when two claim one name.
     """
-    pm = get_plugin_manager()
+    key = f"registry:{kind}"
+    if key in _cache:
+        return dict(_cache[key])
     hook_name = _KINDS[kind]
-    hook = getattr(pm.hook, hook_name)
     out: dict[str, Registered] = {}
-    for impl in reversed(hook.get_hookimpls()):  # registration order
-        owner = _plugin_name(pm, impl.plugin)
-        specs = impl.function() or []
-        for spec in specs:
+    for owner, specs in _results_by_plugin(hook_name):
+        for spec in specs or []:
             name = getattr(spec, "name", None)
             if not isinstance(name, str):
                 raise PluginError(f"plugin {owner!r}: {hook_name} returned {spec!r}, which has no 'name'")
@@ -119,7 +146,8 @@ def registry(kind: str) -> dict[str, Registered]:
                     f"uninstall one of them or rename its {kind}"
                 )
             out[name] = Registered(spec, owner)
-    return out
+    _cache[key] = out
+    return dict(out)
 
 
 def get(kind: str, name: str) -> Any:
@@ -149,10 +177,9 @@ def get_strategy(name: str):
 
 
 def config_dirs() -> list[str]:
-    """Hydra search-path entries contributed by plugins (``register_config_dirs``)."""
-    pm = get_plugin_manager()
+    """Hydra search-path entries contributed by plugins (``register_config_dirs``), hooks run once."""
     dirs: list[str] = []
-    for result in pm.hook.register_config_dirs():
+    for _, result in _results_by_plugin("register_config_dirs"):
         for d in result or []:
             d = str(d)
             if d not in dirs:
