@@ -1,6 +1,10 @@
 """livepose: online dense 3D reconstruction that follows SLAM pose updates.
 
-Public API for plugin authors: ``hookimpl`` and the method contract.
+Public API for plugin authors and scripts: ``hookimpl`` and the method contract
+(imported at once); ``TSDFVolume`` (the exact integer TSDF engine), ``OnlineSession``
+(the scheduler), ``RunCallback`` / ``RunContext`` / ``BundleChange`` (the per-step
+callbacks of ``livepose run``) and ``run_online`` are imported on first use, so
+``import livepose`` stays light; ``livepose.testing.check_method`` is the conformance check.
 """
 
 from livepose.core.hookspecs import hookimpl
@@ -17,6 +21,27 @@ from livepose.core.specs import DatasetSpec, PoseStreamSpec, StrategySpec
 
 __version__ = "0.1.0"
 
+#: public names imported on first access (module, attribute)
+_LAZY = {
+    "TSDFVolume": ("livepose.core.tsdf", "TSDFVolume"),
+    "OnlineSession": ("livepose.core.scheduler", "OnlineSession"),
+    "RunCallback": ("livepose.core.callbacks", "RunCallback"),
+    "RunContext": ("livepose.core.callbacks", "RunContext"),
+    "BundleChange": ("livepose.core.callbacks", "BundleChange"),
+    "run_online": ("livepose.core.runner", "run_online"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'livepose' has no attribute {name!r}")
+
 __all__ = [
     "hookimpl",
     "Bundle",
@@ -30,4 +55,5 @@ __all__ = [
     "PoseStreamSpec",
     "StrategySpec",
     "__version__",
+    *_LAZY,
 ]

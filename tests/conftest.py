@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+pytest_plugins = ["pytester"]  # tests/test_conformance.py runs livepose's pytest plugin in a child pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("LIVEPOSE_SHARED", ROOT.parent / "shared")).resolve()
 

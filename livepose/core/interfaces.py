@@ -232,6 +232,44 @@ class MethodSpec:
             )
 
 
+def _class_name(obj: Any) -> str:
+    cls = obj if isinstance(obj, type) else type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def check_method_parts(parts: Any, method: str = "the method") -> MethodParts:
+    """``parts`` when it is a :class:`MethodParts` whose pieces subclass the interfaces.
+
+    WHY: a part that only looks like an Integrator (duck typing) used to fail at the end of
+    a run, or halfway through it; refusing it when the method is built names the class.
+    Raises :class:`~livepose.core.errors.PluginError` naming the method and the class.
+    """
+    from livepose.core.errors import PluginError
+
+    if not isinstance(parts, MethodParts):
+        raise PluginError(f"method {method}: build() returned {_class_name(parts)}, expected livepose.MethodParts")
+    if not callable(parts.new_reconstruction):
+        raise PluginError(f"method {method}: MethodParts.new_reconstruction must be callable, got {_class_name(parts.new_reconstruction)}")
+    if not isinstance(parts.integrator, Integrator):
+        raise PluginError(f"method {method}: the integrator {_class_name(parts.integrator)} does not subclass livepose.Integrator")
+    if parts.deintegrator is not None and not isinstance(parts.deintegrator, Deintegrator):
+        raise PluginError(
+            f"method {method}: the deintegrator {_class_name(parts.deintegrator)} does not subclass livepose.Deintegrator")
+    if not isinstance(parts.info, dict):
+        raise PluginError(f"method {method}: MethodParts.info must be a dict, got {_class_name(parts.info)}")
+    return parts
+
+
+def check_reconstruction(scene: Any, method: str = "the method") -> Reconstruction:
+    """``scene`` when it subclasses :class:`Reconstruction`; else a PluginError naming its class."""
+    from livepose.core.errors import PluginError
+
+    if not isinstance(scene, Reconstruction):
+        raise PluginError(
+            f"method {method}: new_reconstruction() returned {_class_name(scene)}, which does not subclass livepose.Reconstruction")
+    return scene
+
+
 def stack_poses(poses: Sequence[np.ndarray]) -> np.ndarray:
     """Stack camera-to-world matrices into an (N, 4, 4) float64 array."""
     if len(poses) == 0:

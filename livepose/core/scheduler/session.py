@@ -29,7 +29,8 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from livepose.core.errors import ConfigError, DataFormatError, LiveposeError
-from livepose.core.interfaces import Bundle, Frame, MethodParts, Reconstruction, pose_is_valid, stack_poses
+from livepose.core.interfaces import (Bundle, Frame, MethodParts, Reconstruction, check_method_parts, check_reconstruction,
+                                       pose_is_valid, stack_poses)
 from livepose.core.scheduler.events import Event
 from livepose.core.scheduler.filter import FilterConfig, rotation_angle, centre_distance, view_distance
 from livepose.core.scheduler.strategies import PlannedUpdate, Strategy, make_strategy
@@ -122,11 +123,13 @@ class OnlineSession:
     """
 
     def __init__(self, method_parts: MethodParts, strategy: Any = "deintegrate", filter_cfg: Any = None) -> None:
-        self.parts = method_parts
+        name = str(getattr(method_parts, "info", {}).get("name", "the method")) if isinstance(
+            getattr(method_parts, "info", None), dict) else "the method"
+        self.parts = check_method_parts(method_parts, name)  # parts that do not subclass the interfaces: refused here
         self.strategy: Strategy = make_strategy(strategy)
         self.strategy.check(method_parts)
         self.filter = FilterConfig.from_cfg(filter_cfg)
-        self.reconstruction: Reconstruction = method_parts.new_reconstruction()
+        self.reconstruction: Reconstruction = check_reconstruction(method_parts.new_reconstruction(), name)
         self.t = -1
         self._poses: dict[int, np.ndarray] = {}
         self._last_added = -1

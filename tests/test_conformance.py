@@ -1,0 +1,173 @@
+"""livepose.testing.check_method: every bundled method conforms, and broken methods are caught."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import pytest
+
+from livepose.core import plugins
+from livepose.core.errors import PluginError
+from livepose.testing import MethodCheckError, check_method
+
+PLUGIN = textwrap.dedent(
+    '''
+    from pathlib import Path
+
+    import numpy as np
+
+    from livepose import Deintegrator, Integrator, MethodParts, MethodSpec, Reconstruction, hookimpl
+    from livepose.core.tsdf import TSDFVolume
+
+    KIND = "{kind}"
+
+
+    class Scene(Reconstruction):
+        def __init__(self):
+            self.volume = TSDFVolume(voxel_size=0.08, color=False)
+
+        def extract_mesh(self):
+            return self.volume.extract_mesh()
+
+        def state_dict(self):
+            return {{"volume": self.volume.state_dict()}} if KIND != "forgetful" else {{}}
+
+        def load_state_dict(self, state):
+            if KIND != "forgetful":
+                self.volume.load_state_dict(state["volume"])
+
+        def memory_bytes(self):
+            return self.volume.memory_bytes()
+
+
+    class Fuse(Integrator):
+        def integrate(self, scene, bundle):
+            for frame, pose in zip(bundle.frames, bundle.poses):
+                scene.volume.integrate(frame.depth, frame.intrinsics, pose)
+
+
+    class Unfuse(Deintegrator):
+        def deintegrate(self, scene, bundle):
+            if KIND == "lazy":
+                return  # claims exact de-integration, removes nothing
+            for frame, pose in zip(bundle.frames, bundle.poses):
+                scene.volume.deintegrate(frame.depth, frame.intrinsics, pose)
+
+
+    class LooksLikeFuse:  # duck typing: not an Integrator
+        def integrate(self, scene, bundle):
+            Fuse().integrate(scene, bundle)
+
+
+    def build(cfg):
+        integrator = LooksLikeFuse() if KIND == "duck" else Fuse()
+        return MethodParts(Scene, integrator, Unfuse())
+
+
+    @hookimpl
+    def register_methods():
+        return [MethodSpec(name="conf_" + KIND, description="test-only", build=build, needs_depth=True)]
+
+
+    @hookimpl
+    def register_config_dirs():
+        return [str(Path(__file__).parent / ("conf_configs_" + KIND))]
+    '''
+)
+
+
+@pytest.fixture
+def make_plugin(tmp_path, monkeypatch):
+    """A plugin module of the given kind (honest, lazy, duck, forgetful), with its yaml."""
+    def make(kind: str) -> str:
+        module = f"conf_plugin_{kind}"
+        (tmp_path / f"{module}.py").write_text(PLUGIN.format(kind=kind))
+        conf = tmp_path / f"conf_configs_{kind}" / "method"
+        conf.mkdir(parents=True)
+        (conf / f"conf_{kind}.yaml").write_text(f"name: conf_{kind}\n")
+        monkeypatch.syspath_prepend(str(tmp_path))
+        monkeypatch.setenv("LIVEPOSE_PLUGINS", module)
+        monkeypatch.delitem(sys.modules, module, raising=False)
+        plugins.reset_plugin_manager()
+        return f"conf_{kind}"
+
+    yield make
+    plugins.reset_plugin_manager()
+
+
+def test_rgbd_conforms_under_every_strategy():
+    report = check_method("rgbd")
+    assert set(report.strategies) == {"no_updates", "reintegrate", "deintegrate", "from_scratch", "perfect_deintegrate"}
+    assert "exact: integrate A, B then de-integrate B gives A" in report.passed
+    assert "deintegrate ends with perfect_deintegrate's mesh" in report.passed
+
+
+@pytest.mark.slow
+def test_deepvideomvs_conforms_and_its_deintegration_is_exact():
+    report = check_method("deepvideomvs", strategies=["deintegrate", "perfect_deintegrate"])
+    assert "exact: integrate A, B then de-integrate B gives A" in report.passed
+    assert "deintegrate ends with perfect_deintegrate's mesh" in report.passed
+
+
+@pytest.mark.slow
+def test_neuralrecon_conforms():
+    report = check_method("neuralrecon", strategies=["deintegrate"])
+    assert "learned: de-integration runs" in report.passed and report.strategies == ["deintegrate"]
+
+
+@pytest.mark.slow
+def test_atlas_local_reprediction_is_caught_as_not_exact():
+    """Atlas's features are de-integrated exactly, but its default local re-prediction of the
+    changed blocks does not give back A's mesh (issue 21.6): the check sees that."""
+    with pytest.raises(MethodCheckError, match="atlas.*deintegration='exact', but integrating A and B then de-integrating B is not A"):
+        check_method("atlas", strategies=["deintegrate"])
+
+
+def test_an_honest_third_party_method_passes(make_plugin):
+    name = make_plugin("honest")
+    report = check_method(name, strategies=["deintegrate", "perfect_deintegrate", "no_updates"])
+    assert "exact: integrate A, B then de-integrate B gives A" in report.passed
+
+
+def test_a_method_that_claims_exact_deintegration_but_removes_nothing_fails(make_plugin):
+    name = make_plugin("lazy")
+    with pytest.raises(MethodCheckError, match="conf_lazy.*deintegration='exact', but .* is not A"):
+        check_method(name)
+
+
+def test_parts_that_do_not_subclass_the_interfaces_are_refused_naming_the_class(make_plugin):
+    name = make_plugin("duck")
+    with pytest.raises(MethodCheckError, match="integrator conf_plugin_duck.LooksLikeFuse does not subclass livepose.Integrator"):
+        check_method(name)
+    # and a run refuses it when the session is built, not at the end
+    from livepose.core.scheduler import OnlineSession
+
+    spec = plugins.get_method(name)
+    with pytest.raises(PluginError, match="LooksLikeFuse does not subclass livepose.Integrator"):
+        OnlineSession(spec.build({}), "deintegrate")
+
+
+def test_a_state_dict_that_loses_the_scene_fails(make_plugin):
+    name = make_plugin("forgetful")
+    with pytest.raises(MethodCheckError, match="state_dict\\(\\) -> load_state_dict\\(\\) .* changed the mesh"):
+        check_method(name)
+
+
+def test_the_pytest_plugin_gives_the_check_as_a_fixture(pytester):
+    pytester.makeconftest('pytest_plugins = ["livepose.testing.pytest_plugin"]')
+    pytester.makepyfile("def test_it(check_livepose_method):\n    assert check_livepose_method.__name__ == 'check_method'\n")
+    assert pytester.runpytest_inprocess("-p", "no:cacheprovider").ret == 0
+
+
+def test_the_public_api_exports_the_engine_the_session_and_the_callbacks():
+    import livepose
+    from livepose.core.callbacks import RunCallback
+    from livepose.core.scheduler import OnlineSession
+    from livepose.core.tsdf import TSDFVolume
+
+    assert livepose.TSDFVolume is TSDFVolume and livepose.OnlineSession is OnlineSession
+    assert livepose.RunCallback is RunCallback and callable(livepose.run_online)
+    assert {"TSDFVolume", "OnlineSession", "RunCallback", "RunContext", "BundleChange", "run_online"} <= set(livepose.__all__)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        livepose.nope  # noqa: B018
