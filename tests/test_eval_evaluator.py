@@ -35,7 +35,8 @@ def test_default_config_file_matches_the_dataclass():
     node = OmegaConf.load(Path(livepose.configs.__file__).parent / "eval" / "default.yaml")
     c = eval_config(node)
     assert (c.voxel_size, c.trunc_voxels, c.max_depth, c.threshold, c.downsample) == (0.04, 3.0, 3.0, 0.05, 0.02)
-    assert c.trim and c.enabled and c.stride >= 1
+    assert c.trim and c.enabled
+    assert c.stride == 1 == eval_config().stride  # the paper's Eq. 1: every frame up to t
 
 
 def test_checkpoints_give_rows_and_a_summary(scene):
@@ -117,3 +118,46 @@ def test_wrong_pose_shape_is_rejected(scene):
     ev = OnlineEvaluator(None, ds)
     with pytest.raises(ValueError, match=r"\(6, 4, 4\)"):
         ev.checkpoint(5, room, ds.gt_poses[:3])
+
+
+def test_threads_and_batched_culling_do_not_change_a_score(scene):
+    """The evaluation's speedups are exact: the rows of eval.workers=1 (TSDF updates on one
+    thread) and -1 (every core) are identical, and equal an evaluation that trims each
+    checkpoint from scratch (no incremental renders, no culling); stride 1 and 4."""
+    from livepose.core.evaluation.trim import MeshTrimmer
+    from livepose.core.tsdf import set_num_threads
+
+    ds, room = scene
+    rng = np.random.default_rng(0)
+    poses = ds.gt_poses.copy()
+    meshes = []
+    for k in range(3):
+        m = room.copy()
+        corner = (m.vertices - m.vertices.min(0)).max(1) < 0.6 + 0.3 * k  # a corner of the room moves
+        m.vertices[corner] += rng.normal(0, 0.01, 3)
+        meshes.append(m)
+    keep = {}
+    for stride in (1, 4):
+        got = {}
+        for workers in (1, -1, "scratch"):
+            ev = OnlineEvaluator({"stride": stride, "trim_scale": 0.5, "workers": 1 if workers == "scratch" else workers}, ds)
+            if workers == "scratch":  # every checkpoint trimmed from scratch
+                def from_scratch(mesh, views, _t=ev.trimmer):
+                    out = MeshTrimmer(_t.voxel_size, _t.trunc_voxels, _t.max_depth, _t.scale).trim(mesh, [views[k] for k in sorted(views)])
+                    _t.last_timing = dict.fromkeys(("cull_ms", "render_ms", "fuse_ms", "mesh_ms", "n_rendered", "n_refused"), 0)
+                    return out
+
+                ev.trimmer.update = from_scratch
+            moved = poses.copy()
+            for t, mesh in zip((4, 7, 11), meshes):
+                moved[:2, :3, 3] += 0.002  # two early frames re-posed between checkpoints, the others not
+                ev.checkpoint(t, mesh, moved[: t + 1])
+                if workers == 1 and t > 4:
+                    assert 0 < ev.rows[-1]["trim_rendered"] < ev.rows[-1]["n_views"]  # culling left views out
+            got[workers] = [{k: r[k] for k in ("acc", "comp", "prec", "recall", "fscore", "n_pred_points", "n_gt_points")} for r in ev.rows]
+        assert got[1] == got[-1] == got["scratch"]
+        keep[stride] = got[1]
+    assert keep[1] != keep[4]
+    assert set_num_threads(None) >= 1  # the evaluator put the default back
+    with pytest.raises(ConfigError, match="TSDF threads"):
+        set_num_threads(0)

@@ -185,3 +185,32 @@ def test_only_pixels_that_may_see_a_change_are_cast_again():
     behind = np.array([[[-0.1, -0.1, -0.05], [0.1, 0.1, 0.5]]])  # reaches behind the camera plane
     assert pixels_seeing_boxes(K, np.eye(4), (48, 64), behind, 3.0) is None
     assert len(pixels_seeing_boxes(K, np.eye(4), (48, 64), np.array([[[0, 0, 3.5], [0.1, 0.1, 3.6]]]), 3.0)) == 0
+
+
+def test_cull_views_is_the_one_view_functions_batched():
+    """cull_views gives, for every view, what view_sees_boxes + pixels_seeing_boxes give one by one
+    (boxes in front, beyond max_depth, behind the camera, out of the frustum; two image sizes)."""
+    from livepose.core.evaluation.trim import cull_views, pixels_seeing_boxes, view_sees_boxes
+
+    rng = np.random.default_rng(3)
+    poses = trajectory(12)
+    Ks = [K, K * np.array([[0.5], [0.5], [1.0]])]
+    cams = [(Ks[i % 2], P, (48, 64) if i % 2 == 0 else (24, 32)) for i, P in enumerate(poses)]
+    lo = rng.uniform(-1.5, 2.5, size=(40, 3))
+    boxes = np.stack([lo, lo + rng.uniform(0.02, 0.6, size=(40, 3))], axis=1)
+    small = np.stack([lo, lo + 0.05], axis=1)[:3]  # three small boxes: the last view sees none
+    for sel in (boxes, small, boxes[:1], boxes[:0], np.array([[[-0.1, -0.1, -0.05], [0.1, 0.1, 0.5]]])):
+        got = cull_views(cams, sel, 3.0)
+        kinds = set()
+        for (K_, P, hw), g in zip(cams, got):
+            want = pixels_seeing_boxes(K_, P, hw, sel, 3.0) if view_sees_boxes(K_, P, hw, sel, 3.0) else np.zeros(0, np.int64)
+            if want is None:
+                assert g is None
+                kinds.add("all")
+            else:
+                assert g is not None and np.array_equal(g, want)
+                kinds.add("some" if len(want) else "none")
+        if len(sel) == 40:
+            assert "some" in kinds  # the random boxes exercise partial renders
+        if len(sel) == 3:
+            assert kinds == {"some", "none"}

@@ -7,7 +7,8 @@ defaults:
   - method: rgbd                # method=deepvideomvs | atlas | neuralrecon | <a plugin's method>
   - strategy: deintegrate       # strategy=no_updates | reintegrate | from_scratch
   - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...
-  - eval: default               # eval.trim=false eval.voxel_size=0.04 ...
+  - eval: default               # eval.stride=4 (fast, approximate) eval.trim=false ...
+  - optional experiment: null   # experiment=table1 | table2 | ablation_threshold | ... (configs/experiment/, a sweep each)
   - optional local: default     # git-ignored machine settings (configs/local/default.yaml); missing is fine
   - override hydra/job_logging: livepose   # hydra overrides must close the list
 

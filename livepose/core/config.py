@@ -16,6 +16,34 @@ CONFIG_MODULE = "livepose.configs"
 VERSION_BASE = "1.3"
 
 
+def scene_label(dataset: Any) -> str:
+    """A short folder-safe name of the scene a ``dataset`` node selects, for sweep folders and job names.
+
+    ``dataset.scene`` when set, else the last folder of ``dataset.root``; the synthetic
+    rooms are ``room<scene>`` (``_seed<seed>`` added for another seed). Config files use it
+    as ``${livepose_scene:${dataset}}`` (experiment/*.yaml, hydra/launcher/*.yaml).
+    """
+    import os
+    import re
+
+    node = dataset if isinstance(dataset, dict) else (OmegaConf.to_container(dataset, resolve=True)
+                                                      if OmegaConf.is_config(dataset) else {})
+    scene, root = node.get("scene"), node.get("root")
+    if node.get("name") == "synthetic":
+        label = f"room{scene}" + (f"_seed{node['seed']}" if node.get("seed") not in (None, 0) else "")
+    elif scene not in (None, ""):
+        label = str(scene)
+    elif root not in (None, "", "???"):
+        label = os.path.basename(os.path.normpath(str(root))) or "scene"
+    else:
+        label = "scene"
+    return re.sub(r"[^A-Za-z0-9._+-]+", "-", label)
+
+
+if not OmegaConf.has_resolver("livepose_scene"):
+    OmegaConf.register_new_resolver("livepose_scene", scene_label)
+
+
 def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConfig:
     """Compose ``config_name`` with hydra overrides, outside of ``@hydra.main``.
 

@@ -816,6 +816,7 @@ def _metrics(cfg: Any, settings: RunSettings, setup: _Setup, evaluator: Any, eve
         first_unscored_t=unscored[0]["t"] if unscored else None,
         unscored_reason=unscored[-1].get("unscored") if unscored else None,
         eval_enabled=evaluator is not None,
+        eval_stride=evaluator.cfg.stride if evaluator is not None else None,  # 1 = paper Eq. 1 (every frame)
         wall_s=None,
         recon_s=session.method_seconds_total,
         eval_s=float(evaluator.elapsed_s) if evaluator is not None else 0.0,

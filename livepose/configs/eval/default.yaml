@@ -7,12 +7,12 @@ voxel_size: 0.04       # metres
 trunc_voxels: 3        # truncation distance in voxels (12 cm)
 max_depth: 3.0         # metres; deeper GT depth is ignored
 # Frames used by the live GT and by trimming: 0, stride, 2*stride, ... <= t, and t itself.
-# 4 cuts the evaluation's fusion and rendering 4x against every frame (1); on the
-# fast-moving hololens sample its final GT holds 87% of the every-frame GT's surface
-# (8: 72%), and the trimming uses the same views, so prediction and GT stay comparable.
-# Even so the evaluation costs more than the rgbd reconstruction: docs/performance.md,
-# "Evaluation", has the figures for strides 1, 4, 8.
-stride: 4
+# 1 (the default) is the paper's Eq. 1: every frame up to t. A larger stride is a fast,
+# approximate option (metrics.json and the report's caption record it): on the
+# fast-moving hololens sample stride 4 keeps 87% of the every-frame GT's surface (8: 72%)
+# and moves the rgbd F-score by about as much as the gaps between strategies.
+# docs/performance.md, "Evaluation", has the costs.
+stride: 1
 # trimming: render the predicted mesh into those cameras and re-fuse the depths, so
 # geometry no camera saw is not scored
 trim: true
@@ -20,5 +20,5 @@ trim_scale: 0.25       # render resolution relative to the frames (0.25 of 540x3
 # metrics
 threshold: 0.05        # metres: precision / recall distance
 downsample: 0.02       # metres: voxel downsampling of both vertex sets (0 = none)
-workers: 1             # KD-tree query threads (-1 = all cores)
+workers: 1             # threads of the evaluation: KD-tree queries and the GT / trim TSDF updates (-1 = all cores)
 depth_cache_mb: 512    # GT depths kept in memory for re-integration

@@ -23,9 +23,9 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 from livepose.core.atomic import ensure_dir, replacing, write_text
 from livepose.core.evaluation.rundir import RunDir, find_runs
@@ -96,8 +96,37 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     return n_lines
 
 
-def table_note(rows: Sequence[dict], n_runs: int) -> str:
-    """The line under the table: what was averaged, and every row with null metrics."""
+def run_stride(metrics: dict) -> Optional[int]:
+    """The ``eval.stride`` a run was scored with (metrics.json, else its fingerprint inputs; None: unknown)."""
+    value = metrics.get("eval_stride")
+    if value is None and isinstance(metrics.get("fingerprint_inputs"), dict):
+        value = metrics["fingerprint_inputs"].get("eval.stride")
+    try:
+        return None if value is None or isinstance(value, bool) else int(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def stride_note(runs: Sequence[dict]) -> str:
+    """How the runs were evaluated: every frame (the paper's Eq. 1) or every N-th (a fast option)."""
+    strides = Counter(run_stride(m) for m in runs if m.get("eval_enabled", True))
+    if not strides:
+        return ""
+    if len(strides) == 1:
+        s = next(iter(strides))
+        if s == 1:
+            return "Evaluation: live ground truth of every frame up to t (eval.stride=1, the paper's Eq. 1)."
+        if s is None:
+            return "Evaluation: eval.stride not recorded (metrics.json of an older livepose)."
+        return (f"Evaluation: every {s}th frame up to t (eval.stride={s}, a fast approximation of the paper's "
+                "Eq. 1, which uses every frame).")
+    parts = ", ".join(f"{'unknown' if s is None else s} ({n} run(s))" for s, n in sorted(strides.items(), key=lambda kv: (kv[0] is None, kv[0] or 0)))
+    return f"Evaluation: eval.stride differs between runs: {parts} (rows with another stride are labelled)."
+
+
+def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = ()) -> str:
+    """The lines under the table: what was averaged, how the runs were evaluated (``runs``:
+    their metrics.json), and every row with null metrics."""
     scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
     counts = {(r["n_scored_scenes"], r["n_scenes"]) for r in rows}
     if counts == {(1, 1)} and len(scenes) == 1:
@@ -107,6 +136,9 @@ def table_note(rows: Sequence[dict], n_runs: int) -> str:
     else:
         what = "means over the scenes of each row (column Scenes)"
     note = f"{n_runs} run(s); {what}; metrics in metres, latency per bundle."
+    evaluated = stride_note(runs)
+    if evaluated:
+        note += f"\n{evaluated}"
     nulls = [r for r in rows if r["n_unscored_runs"]]
     if nulls:
         items = [f"{r['method']} {STRATEGY_LABELS.get(r['strategy'], r['strategy'])}"
@@ -132,7 +164,7 @@ def main(argv: list[str]) -> int:
     ensure_dir(out)
     rows = aggregate_rows([r.metrics for r in runs])
     table = format_table(rows, table=args.table)
-    note = table_note(rows, len(runs))
+    note = table_note(rows, len(runs), [r.metrics for r in runs])
     write_text(out / "table.md", f"{table}\n\n{note}\n")
     write_csv(rows, out / "table.csv")
     n_lines = plot_fscore_over_time(runs, out / "fscore_over_time.png")

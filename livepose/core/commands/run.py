@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Sequence
 
+import livepose.core.config  # noqa: F401  (registers the ${livepose_scene:...} resolver, in launcher workers too)
 from livepose.core.errors import LiveposeError, OutputError
 
 log = logging.getLogger("livepose.run")

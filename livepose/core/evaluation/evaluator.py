@@ -19,6 +19,7 @@ from livepose.core.errors import ConfigError
 from livepose.core.evaluation.live_gt import LiveGroundTruth, selected_frames
 from livepose.core.evaluation.metrics import METRIC_KEYS, mesh_metrics
 from livepose.core.evaluation.trim import MeshTrimmer
+from livepose.core.tsdf import set_num_threads
 
 __all__ = ["EvalConfig", "eval_config", "OnlineEvaluator"]
 
@@ -31,7 +32,7 @@ class EvalConfig:
     voxel_size: float = 0.04
     trunc_voxels: float = 3.0
     max_depth: float = 3.0
-    stride: int = 4
+    stride: int = 1
     trim: bool = True
     trim_scale: float = 0.25
     threshold: float = 0.05
@@ -152,6 +153,15 @@ class OnlineEvaluator:
         """
         if not self.enabled:
             return None
+        # the evaluation's TSDF updates are small (a 135x90 render, one frame): on eval.workers
+        # threads (1 by default) they cost about a fifth less CPU than spread over every core
+        previous = set_num_threads(None if self.cfg.workers == -1 else self.cfg.workers)
+        try:
+            return self._checkpoint(t, pred_mesh, poses)
+        finally:
+            set_num_threads(previous)
+
+    def _checkpoint(self, t: int, pred_mesh: Any, poses: Any) -> dict[str, Any]:
         start = time.perf_counter()
         t = int(t)
         poses = self._check_poses(t, poses)

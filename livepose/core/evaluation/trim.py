@@ -25,7 +25,7 @@ import numpy as np
 from livepose.core.tsdf import TSDFVolume
 from livepose.core.tsdf.mesh import splitmix64
 
-__all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "pixels_seeing_boxes", "MeshTrimmer"]
+__all__ = ["Camera", "FusedView", "scaled_camera", "camera_rays", "iter_depths", "render_depths", "triangle_keys", "changed_boxes", "view_sees_boxes", "pixels_seeing_boxes", "cull_views", "MeshTrimmer"]
 
 #: (intrinsics (3, 3), camera-to-world pose (4, 4), (height, width)) of one view
 Camera = tuple[np.ndarray, np.ndarray, tuple[int, int]]
@@ -267,6 +267,72 @@ def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], bo
     return None if len(pix) > 0.7 * h * w else pix
 
 
+def cull_views(cameras: Sequence[Camera], boxes: np.ndarray, max_depth: float) -> list[Optional[np.ndarray]]:
+    """:func:`view_sees_boxes` and :func:`pixels_seeing_boxes` for many views at once.
+
+    Why: at ``eval.stride=1`` a checkpoint has hundreds of unchanged views, and testing
+    them one by one (a small numpy pipeline each) cost more than the renders it saves.
+    Returns, per camera, what :func:`pixels_seeing_boxes` returns for a view that
+    :func:`view_sees_boxes` (an empty array where it is False): the flat indices of the
+    pixels to cast again, None (cast the whole view), or an empty array (nothing to cast).
+    The same arithmetic as the one-view functions, so the same answers
+    (tests/test_trim.py checks it).
+    """
+    n_views = len(cameras)
+    if n_views == 0:
+        return []
+    if len(boxes) == 0:
+        return [np.zeros(0, dtype=np.int64) for _ in range(n_views)]
+    lo, hi = boxes[:, 0], boxes[:, 1]
+    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
+    out: list[Optional[np.ndarray]] = [np.zeros(0, dtype=np.int64)] * n_views
+    # views of one image size and intrinsics are handled together (a sequence has one or a few)
+    groups: dict[tuple, list[int]] = {}
+    for i, (K, _, hw) in enumerate(cameras):
+        groups.setdefault((int(hw[0]), int(hw[1]), np.asarray(K, dtype=np.float64).tobytes()), []).append(i)
+    for (h, w, _), idx in groups.items():
+        K = np.asarray(cameras[idx[0]][0], dtype=np.float64)
+        world_to_cam = np.linalg.inv(np.stack([np.asarray(cameras[i][1], dtype=np.float64) for i in idx]))  # (V, 4, 4)
+        c = corners[None] @ np.swapaxes(world_to_cam[:, None, :3, :3], -1, -2) + world_to_cam[:, None, None, :3, 3]
+        x, y, z = c[..., 0], c[..., 1], c[..., 2]  # (V, N, 8)
+        u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
+        v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
+        outside = (
+            (z <= 0).all(2) | (z > max_depth).all(2) | (x < u0 * z).all(2) | (x > u1 * z).all(2)
+            | (y < v0 * z).all(2) | (y > v1 * z).all(2)
+        )  # (V, N)
+        seen = ~outside
+        sees = seen.any(1)
+        behind = ((z <= 1e-6).any(2) & seen).any(1)  # a seen box reaching behind the camera: render it all
+        rect_views = np.flatnonzero(sees & ~behind)
+        for j in np.flatnonzero(sees & behind):
+            out[idx[j]] = None
+        if not len(rect_views):
+            continue
+        per_chunk = max(1, 4_000_000 // ((h + 1) * (w + 1)))  # bounds the masks' memory at full resolution
+        for start in range(0, len(rect_views), per_chunk):
+            chunk = rect_views[start : start + per_chunk]
+            vi, bi = np.nonzero(seen[chunk])  # (view, box) pairs
+            xs, ys, zs = x[chunk][vi, bi], y[chunk][vi, bi], z[chunk][vi, bi]  # (P, 8)
+            u = K[0, 0] * xs / zs + K[0, 2]
+            v = K[1, 1] * ys / zs + K[1, 2]
+            cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
+            cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
+            cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
+            cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
+            # union of each view's rectangles: +1/-1 at their corners, then a 2D prefix sum
+            marks = np.zeros((len(chunk), h + 1, w + 1), dtype=np.int32)
+            np.add.at(marks, (vi, cv0, cu0), 1)
+            np.add.at(marks, (vi, cv0, cu1 + 1), -1)
+            np.add.at(marks, (vi, cv1 + 1, cu0), -1)
+            np.add.at(marks, (vi, cv1 + 1, cu1 + 1), 1)
+            masks = marks.cumsum(1, dtype=np.int32).cumsum(2, dtype=np.int32)[:, :h, :w] > 0
+            counts = masks.reshape(len(chunk), -1).sum(1)
+            for r, j in enumerate(chunk):
+                out[idx[j]] = None if counts[r] > 0.7 * h * w else np.flatnonzero(masks[r])
+    return out
+
+
 class MeshTrimmer:
     """Render-and-refuse trimming with the evaluation's TSDF parameters.
 
@@ -347,19 +413,23 @@ class MeshTrimmer:
         boxes = None
         if self._last_input is not None:
             boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now)
-        keys, pixels = [], []
+        keys, pixels, same = [], [], []
         for k in sorted(views):
             K, P, hw = views[k]
             old = fused.get(k)
             if old is None or boxes is None or not (np.array_equal(old[1], P) and np.array_equal(old[0], K) and old[2].shape == tuple(hw)):
                 keys.append(k)
                 pixels.append(None)
-            elif view_sees_boxes(K, P, hw, boxes, self.max_depth):
-                # same camera: only the rays that may meet a changed triangle are cast again
-                pix = pixels_seeing_boxes(K, P, hw, boxes, self.max_depth)
+            else:
+                same.append(k)
+        # same camera: only the rays that may meet a changed triangle are cast again
+        if same:
+            for k, pix in zip(same, cull_views([views[k] for k in same], boxes, self.max_depth)):
                 if pix is None or len(pix):
                     keys.append(k)
                     pixels.append(pix)
+        order = sorted(range(len(keys)), key=keys.__getitem__)  # frame order, as before
+        keys, pixels = [keys[i] for i in order], [pixels[i] for i in order]
         cams = [views[k] for k in keys]
         c0 = time.perf_counter()
         render_s = fuse_s = 0.0

@@ -27,7 +27,7 @@ import numpy as np
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.tsdf import _kernels as K_
 
-__all__ = ["TSDFVolume"]
+__all__ = ["TSDFVolume", "set_num_threads"]
 
 _FORMAT = "livepose-tsdf/1"
 
@@ -47,6 +47,21 @@ def _default_threads() -> int:
 
 
 _N_THREADS = _default_threads()
+
+
+def set_num_threads(n: Optional[int]) -> int:
+    """Threads per frame update from now on (None: the default, LIVEPOSE_TSDF_THREADS or the
+    usable cores, at most 4); returns the previous count, so a caller can put it back.
+
+    Results do not depend on it (the sums are integers, each block is updated by one thread).
+    Why: small updates (a 135x90 render) cost more CPU handing blocks to a helper than
+    they save, and parallel jobs on one machine should not each use every core.
+    """
+    global _N_THREADS
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+        raise ConfigError(f"TSDF threads: expected a positive integer or None, got {n!r}")
+    previous, _N_THREADS = _N_THREADS, _default_threads() if n is None else int(n)
+    return previous
 _POOL: Optional[ThreadPoolExecutor] = None
 _POOL_LOCK = threading.Lock()
 #: blocks per chunk that one thread claims at a time
