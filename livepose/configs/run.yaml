@@ -9,6 +9,7 @@ defaults:
   - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...
   - eval: default               # eval.stride=4 (fast, approximate) eval.trim=false ...
   - optional experiment: null   # experiment=table1 | table2 | ablation_threshold | ... (configs/experiment/, a sweep each)
+  - optional cluster: null      # cluster=local (joblib, all cores) | slurm (submitit): pip install livepose[cluster]
   - optional local: default     # git-ignored machine settings (configs/local/default.yaml); missing is fine
   - override hydra/job_logging: livepose   # hydra overrides must close the list
 
@@ -24,6 +25,8 @@ align_gravity: auto             # true: rotate the scene (GT and every pose esti
                                 # only for z-up methods (atlas: trained on z-up rooms, MethodSpec.z_up) and scenes whose up
                                 # is > 10 deg off +z (the hololens sample is y-up). docs/data.md
 warmup: true                    # integrate one frame into a throwaway scene first, so JIT/first-call costs stay out of latencies
+threads: null                   # CPU threads of the run: torch, numba, the TSDF engine, OpenMP/BLAS (null = leave as is);
+                                # set it when jobs run side by side (cluster=local | slurm set it), docs/running_the_benchmark.md
 
 hydra:
   run:

@@ -83,6 +83,7 @@ class RunSettings:
     align_gravity: Union[bool, Literal["auto"]] = setting("auto", "rotate the scene so its up is +z: true | false | auto")
     warmup: bool = setting(True, "integrate one frame into a throwaway scene first (JIT costs stay out of latencies)")
     overwrite: bool = setting(False, "replace a run already in the output folder (atomically, when the new one is done)")
+    threads: Optional[int] = setting(None, "CPU threads of this run (torch, numba, TSDF, OpenMP); null = leave as is", ge=1)
 
 
 def run_settings(cfg: Any) -> RunSettings:
@@ -570,6 +571,9 @@ def run_online(
     wall_start = time.perf_counter()
     settings = run_settings(cfg)
     _check_device(settings)
+    from livepose.core.threads import apply_threads
+
+    apply_threads(settings.threads)
     folder = RunFolder(out_dir)
     resume_path = _resume_path(settings.resume) if settings.resume else None  # fail before any data is read
     _check_nodes(cfg)

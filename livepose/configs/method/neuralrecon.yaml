@@ -1,7 +1,8 @@
 # NeuralRecon (Sun et al. 2021) with the learned de-integration GRU G- (livepose paper, Sec. 4.4).
 # Node passed to the method's build(); `livepose train method=neuralrecon` reads train.*.
 name: neuralrecon
-weights: default      # a livepose weights file (final.pt of livepose train); default = the shipped small CPU model
+weights: default      # a livepose weights file (final.pt of livepose train); default = the shipped small CPU model;
+                      # static = the shipped model trained on static poses only (Table 2 row c)
 untrained: false      # true: random weights (tests only)
 threads: null         # torch threads at inference; null = leave as is
 exact_site_removal: false  # true: record the sites each bundle's pass produced; a de-integration then deletes the

@@ -44,18 +44,37 @@ def run_task(cfg: Any, errors: list) -> Any:
     try:
         metrics = run_online(cfg, out_dir)
     except LiveposeError as exc:
-        log.error("%s", exc)
+        _record_failure(out_dir, exc)
         errors.append(exc)
         return None
     except OSError as exc:  # not through livepose's own writers (e.g. a plugin's file)
         error = OutputError(f"{exc.filename or out_dir}: {exc.strerror or exc}")
-        log.error("%s", error)
+        _record_failure(out_dir, error)
         errors.append(error)
         return None
     from livepose.core.evaluation import format_table
 
-    print(f"\n{out_dir}\n{format_table([metrics])}\n", flush=True)
+    skipped = " (skipped: it already holds the finished result of this config fingerprint)" if metrics.get("skipped") else ""
+    print(f"\n{out_dir}{skipped}\n{format_table([metrics])}\n", flush=True)
     return metrics.get("fscore")
+
+
+#: written into a job's folder when it fails (a .log file: the folder stays re-runnable, see RunFolder)
+FAILURE_FILE = "livepose-error.log"
+
+
+def _record_failure(out_dir: str, exc: Exception) -> None:
+    """Log the error and leave it in the job's folder: a sweep's other jobs go on, and a job run
+    by a launcher in another process (joblib, SLURM) still says why it failed."""
+    import time
+    from pathlib import Path
+
+    log.error("%s", exc)
+    try:
+        with (Path(out_dir) / FAILURE_FILE).open("a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {type(exc).__name__}: {exc}\n")
+    except OSError:
+        pass  # the folder itself is what failed: the log line above is the record
 
 
 def main(argv: list[str]) -> int:

@@ -22,6 +22,8 @@ __all__ = ["NeuralReconScene", "NeuralReconIntegrator", "NeuralReconDeintegrator
            "DEFAULT_WEIGHTS"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_small.pt"
+#: the shipped model trained on static poses only (``weights=static``; Table 2 row c, docs/neuralrecon.md)
+STATIC_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_static.pt"
 
 
 class NeuralReconScene(Reconstruction):
@@ -144,6 +146,8 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
         weights = DEFAULT_WEIGHTS
     elif node.get("untrained") is True:
         weights = None
+    elif weights == "static":
+        weights = STATIC_WEIGHTS
     if node.get("threads"):
         torch.set_num_threads(int(node["threads"]))
     model_over = node.get("model") or {}

@@ -1,0 +1,23 @@
+# @package _global_
+# Sweep jobs as a SLURM job array (pip install livepose[cluster]: hydra-submitit-launcher).
+#   livepose run -m experiment=table1 method=deepvideomvs dataset=scannet dataset.root=... \
+#       cluster=slurm hydra.launcher.partition=cpu hydra.launcher.timeout_min=600
+# Every key below is hydra.launcher.<key>=... on the command line (or in configs/local/default.yaml).
+# The array is named livepose_<method>_<dataset>; each task's run folder (and its log's first line)
+# says method/strategy/scene. docs/running_the_benchmark.md.
+defaults:
+  - override /hydra/launcher: submitit_slurm
+threads: 4                       # CPU threads per job: torch, numba, TSDF, OpenMP (= the cores SLURM gives it)
+hydra:
+  launcher:
+    partition: null              # your cluster's partition (sinfo lists them); null = the cluster's default
+    account: null
+    timeout_min: 240             # per job; a learned method on one ScanNet scene needs 1-4 h on 4 cores
+    cpus_per_task: ${threads}
+    mem_gb: 16
+    gpus_per_node: 0             # no bundled method runs on a GPU yet (device=cpu)
+    tasks_per_node: 1
+    nodes: 1
+    array_parallelism: 64        # tasks of the array running at once
+    name: livepose_${method.name}_${dataset.name}
+    submitit_folder: ${hydra.sweep.dir}/.submitit/%j
