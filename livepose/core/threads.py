@@ -30,15 +30,15 @@ def apply_threads(n: Optional[int]) -> None:
     n = int(n)
     for key in _ENV_KEYS:
         os.environ[key] = str(n)
-    import torch
-
-    torch.set_num_threads(n)
     try:
         import numba
 
         numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     except (ImportError, ValueError):  # pragma: no cover - numba missing or its pool is smaller
         pass
+    import torch
+
+    torch.set_num_threads(n)  # after numba: starting numba's OpenMP layer resets the shared OpenMP count
     from livepose.core.tsdf import set_num_threads
 
     set_num_threads(n)

@@ -1,0 +1,130 @@
+"""Sweeps at scale: experiment files, scene labels, launchers (joblib, submitit), resumable sweeps, threads."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from livepose.core import cli
+from livepose.core.config import compose, scene_label
+
+#: tiny end-to-end settings (as tests/test_run.py): 80 synthetic frames, one loop closure
+TINY = ["dataset.n_frames=80", "dataset.height=120", "dataset.width=160", "method.voxel_size=0.08",
+        "eval.stride=8", "eval.trim=false"]
+STRATEGIES = ("no_updates", "reintegrate", "deintegrate", "from_scratch")
+
+pytestmark = pytest.mark.usefixtures("keep_logging")
+
+
+def _sweep_config(overrides):
+    """The hydra node of a composed multirun config (sweeper params, sweep dir and subdir)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="livepose.configs", version_base="1.3"):
+        return hydra_compose(config_name="run", overrides=list(overrides), return_hydra_config=True)
+
+
+def test_scene_labels_name_the_scene_folder_safely():
+    assert scene_label({"name": "synthetic", "scene": 0, "seed": 0}) == "room0"
+    assert scene_label({"name": "synthetic", "scene": 2, "seed": 5}) == "room2_seed5"
+    assert scene_label({"name": "dvmvs", "root": "../shared/data/hololens-000/", "scene": None}) == "hololens-000"
+    assert scene_label({"name": "scannet", "root": "/d/scans/scene0707_00", "scene": "my scene/1"}) == "my-scene-1"
+    assert scene_label({"name": "tum"}) == "scene"
+
+
+@pytest.mark.parametrize("name", ["table1", "table2", "ablation_threshold", "ablation_bundle_size", "ablation_recompute_depth"])
+def test_every_experiment_is_a_multirun_with_a_stable_folder(name):
+    cfg = _sweep_config([f"experiment={name}", "dataset=hololens"])
+    hydra = cfg.hydra
+    assert hydra.mode.name == "MULTIRUN" and hydra.sweeper.params
+    assert "${now:" not in str(hydra.sweep.dir) and str(hydra.sweep.dir).startswith(f"outputs/experiments/{name}/")
+
+
+def test_table1_sweeps_the_four_strategies_and_table2_rows_set_method_and_strategy():
+    cfg = _sweep_config(["experiment=table1", "method=deepvideomvs"])
+    assert [s.strip() for s in cfg.hydra.sweeper.params.strategy.split(",")] == list(STRATEGIES)
+    assert cfg.hydra.sweep.dir == "outputs/experiments/table1/deepvideomvs_synthetic"
+    want = {"a": ("neuralrecon", "deintegrate", {}), "b": ("neuralrecon", "from_scratch", {}),
+            "c": ("neuralrecon", "from_scratch", {"weights": "static"}), "d": ("deepvideomvs", "deintegrate", {}),
+            "f": ("deepvideomvs", "deintegrate", {"recompute_depth_on_update": True})}
+    assert _sweep_config(["experiment=table2"]).hydra.sweeper.params["+table2_row"] == ",".join(want)
+    for row, (method, strategy, keys) in want.items():
+        cfg = compose("run", [f"+table2_row={row}"])
+        assert (cfg.method.name, cfg.strategy.name) == (method, strategy)
+        for k, v in keys.items():
+            assert cfg.method[k] == v
+
+
+def test_cluster_profiles_set_a_thread_count_per_job():
+    local = _sweep_config(["cluster=local"])
+    assert local.threads == 1 and "joblib" in local.hydra.launcher._target_.lower()
+    slurm = _sweep_config(["cluster=slurm", "experiment=table1", "threads=8"])
+    assert slurm.hydra.launcher.cpus_per_task == 8 and "slurm" in slurm.hydra.launcher._target_.lower()
+    assert slurm.hydra.launcher.name == "livepose_rgbd_synthetic"
+
+
+def test_threads_key_sets_torch_and_the_tsdf_engine():
+    import torch
+
+    from livepose.core.runner import run_settings
+    from livepose.core.threads import apply_threads
+    from livepose.core.tsdf import set_num_threads
+
+    assert run_settings(compose("run", ["threads=2"])).threads == 2
+    from livepose.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="threads"):
+        run_settings(compose("run", ["threads=0"]))
+    before_torch, before_tsdf = torch.get_num_threads(), set_num_threads(None)
+    try:
+        apply_threads(1)
+        assert torch.get_num_threads() == 1 and set_num_threads(None) == 1
+    finally:
+        torch.set_num_threads(before_torch)
+        set_num_threads(before_tsdf)
+
+
+def _runs(sweep: Path) -> dict[str, dict]:
+    return {d.name: json.loads((d / "metrics.json").read_text()) for d in sweep.iterdir() if (d / "metrics.json").is_file()}
+
+
+@pytest.mark.slow
+def test_table1_through_joblib_then_resubmitted_skips_every_job(tmp_path, capsys):
+    """experiment=table1 on two joblib workers runs the four strategies; the same command again
+    finds them in its stable folder and skips all four (logged in each job's log, nothing rewritten);
+    `livepose report` gives one row per strategy, captioned with the evaluation's stride."""
+    sweep = tmp_path / "table1"
+    argv = ["run", "experiment=table1", "cluster=local", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}", *TINY]
+    assert cli.main(argv) == 0
+    runs = _runs(sweep)
+    assert sorted(runs) == sorted(f"rgbd_{s}_room0" for s in STRATEGIES)
+    assert all(m["fscore"] is not None and m["eval_stride"] == 8 for m in runs.values())
+    stamps = {name: (sweep / name / "metrics.json").stat().st_mtime_ns for name in runs}
+    capsys.readouterr()
+    assert cli.main(argv) == 0
+    assert {name: (sweep / name / "metrics.json").stat().st_mtime_ns for name in runs} == stamps
+    for name in runs:
+        assert "skipped: the folder already holds the finished result" in (sweep / name / "livepose.log").read_text()
+    assert cli.main(["report", str(sweep)]) == 0
+    out = capsys.readouterr().out
+    with (sweep / "table.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(r["strategy"] for r in rows) == sorted(STRATEGIES) and all(r["n_scenes"] == "1" for r in rows)
+    assert "eval.stride=8" in out and "approximation" in out
+
+
+@pytest.mark.slow
+def test_submitit_local_runs_a_sweep_and_a_failed_job_does_not_stop_the_others(tmp_path):
+    sweep = tmp_path / "sub"
+    argv = ["run", "-m", "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${eval.max_depth}",
+            "strategy=deintegrate", "eval.max_depth=3.0,-1.0", *TINY]
+    cli.main(argv)  # the failed job is reported by its own process, not raised here
+    assert sorted(_runs(sweep)) == ["3.0"]
+    error = (sweep / "-1.0" / "livepose-error.log").read_text()
+    assert "eval.max_depth" in error and "positive" in error
