@@ -128,3 +128,30 @@ def test_submitit_local_runs_a_sweep_and_a_failed_job_does_not_stop_the_others(t
     assert sorted(_runs(sweep)) == ["3.0"]
     error = (sweep / "-1.0" / "livepose-error.log").read_text()
     assert "eval.max_depth" in error and "positive" in error
+
+
+def test_split_files_give_one_sweep_value_and_bad_ones_name_the_line(tmp_path, capsys):
+    from livepose.core.commands.split import read_split, split_path
+    from livepose.core.errors import ConfigError, DataFormatError
+
+    test_split = read_split(split_path("scannet_test"))
+    assert len(test_split) == 100 and test_split[0] == "scene0707_00" and test_split[-1] == "scene0806_00"
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    good = tmp_path / "two.txt"
+    good.write_text("# two scenes\na\n\nb  # the second\n")
+    assert cli.main(["split", str(good), "--root", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.strip() == "a,b"
+    for text, where in (("a\nb,c\n", ":2:"), ("a\n../x\n", ":2:"), ("a\nb\na\n", "listed twice"), ("# none\n", "no scene")):
+        bad = tmp_path / "bad.txt"
+        bad.write_text(text)
+        with pytest.raises(DataFormatError, match=where):
+            read_split(bad)
+    good.write_text("a\nc\n")
+    with pytest.raises(ConfigError, match="1 of 2 scenes are not folders.*c"):
+        read_split(good, tmp_path)
+    with pytest.raises(ConfigError, match="shipped: hololens_sample, scannet_test"):
+        split_path("nosuch")
+    # a scene of the split selects its folder through dataset.root's interpolation
+    cfg = compose("run", ["dataset=dvmvs", "dataset.root=/data/scans/${dataset.scene}", "dataset.scene=scene0707_00"])
+    assert cfg.dataset.root == "/data/scans/scene0707_00" and scene_label(cfg.dataset) == "scene0707_00"

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("livepose.core.commands.report", "Table-1 style table and F-score plot from run directories"),
     "eval-mesh": ("livepose.core.commands.eval_mesh", "metrics of one predicted mesh against one ground-truth mesh"),
     "posestream": ("livepose.core.commands.posestream", "simulate a SLAM pose stream, or summarise a stream file"),
+    "split": ("livepose.core.commands.split", "the scenes of a split file as one sweep value (-m dataset.scene=...)"),
     "bench": ("livepose.core.commands.bench", "benchmarks: tsdf, render, eval"),
     "train": ("livepose.core.commands.train", "train a learned method (method=deepvideomvs | atlas | neuralrecon)"),
 }
