@@ -284,3 +284,13 @@ def test_the_report_names_null_scenes_under_the_table(tmp_path):
     with (tmp_path / "runs" / "table.csv").open() as fh:
         (row,) = list(csv.DictReader(fh))
     assert (row["n_scenes"], row["n_scored_scenes"], row["unscored_scenes"], row["fscore"]) == ("2", "1", "synthetic:room1", "0.6")
+
+
+def test_the_caption_says_how_the_runs_were_evaluated():
+    from livepose.core.commands.report import stride_note
+
+    assert "eval.stride=1, the paper's Eq. 1" in stride_note([{"eval_stride": 1}, {"fingerprint_inputs": {"eval.stride": 1}}])
+    assert "eval.stride=4, a fast approximation" in stride_note([{"eval_stride": 4}])
+    mixed = stride_note([{"eval_stride": 1}, {"eval_stride": 4}, {"eval_stride": 4}, {}])
+    assert "differs between runs: 1 (1 run(s)), 4 (2 run(s)), unknown (1 run(s))" in mixed
+    assert stride_note([{"eval_enabled": False}]) == ""

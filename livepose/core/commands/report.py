@@ -11,7 +11,9 @@ Reads every metrics.json under the given run or multirun directories and writes,
   (from scratch and perfect de-integration are reference rows, set apart and not
   ranked); ``--table 2``: the paper's Table 2 layout instead (lettered rows, F-score and
   latencies, every row ranked); column Scenes counts the scenes averaged ("1 of 2": a scene with
-  null metrics, named below the table, is counted but not averaged);
+  null metrics, named below the table, is counted but not averaged); the caption under
+  the table says how many runs and scenes, and the evaluation's ``eval.stride`` (1: every
+  frame, the paper's Eq. 1; larger: a fast approximation);
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
   strategy, one panel per method and scene, update events (events.jsonl) marked.
 
