@@ -218,7 +218,7 @@ def test_every_subcommand_help_prints_usage(capsys):
     from livepose.core.commands.bench import available
 
     commands = [["run"], ["demo"], ["plugins"], ["report"], ["eval-mesh"], ["posestream"], ["posestream", "simulate"],
-                ["posestream", "stats"], ["bench"], ["train"], *(["bench", name] for name in available())]
+                ["posestream", "stats"], ["bench"], ["train"], ["split"], *(["bench", name] for name in available())]
     for words in commands:
         try:
             rc = cli.main([*words, "--help"])
