@@ -155,3 +155,12 @@ def test_split_files_give_one_sweep_value_and_bad_ones_name_the_line(tmp_path, c
     # a scene of the split selects its folder through dataset.root's interpolation
     cfg = compose("run", ["dataset=dvmvs", "dataset.root=/data/scans/${dataset.scene}", "dataset.scene=scene0707_00"])
     assert cfg.dataset.root == "/data/scans/scene0707_00" and scene_label(cfg.dataset) == "scene0707_00"
+
+
+def test_slurm_partition_and_account_come_from_the_environment(monkeypatch):
+    monkeypatch.setenv("LIVEPOSE_SLURM_PARTITION", "cpu-long")
+    monkeypatch.setenv("LIVEPOSE_SLURM_ACCOUNT", "lab")
+    launcher = _sweep_config(["cluster=slurm"]).hydra.launcher
+    assert (launcher.partition, launcher.account) == ("cpu-long", "lab")
+    monkeypatch.delenv("LIVEPOSE_SLURM_PARTITION")
+    assert _sweep_config(["cluster=slurm"]).hydra.launcher.partition is None

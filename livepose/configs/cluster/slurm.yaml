@@ -2,7 +2,8 @@
 # Sweep jobs as a SLURM job array (pip install livepose[cluster]: hydra-submitit-launcher).
 #   livepose run -m experiment=table1 method=deepvideomvs dataset=scannet dataset.root=... \
 #       cluster=slurm hydra.launcher.partition=cpu hydra.launcher.timeout_min=600
-# Every key below is hydra.launcher.<key>=... on the command line (or in configs/local/default.yaml).
+# Every key below is hydra.launcher.<key>=... on the command line; partition and account also come from
+# the environment (LIVEPOSE_SLURM_PARTITION, LIVEPOSE_SLURM_ACCOUNT), set once per cluster.
 # The array is named livepose_<method>_<dataset>; each task's run folder (and its log's first line)
 # says method/strategy/scene. docs/running_the_benchmark.md.
 defaults:
@@ -10,8 +11,8 @@ defaults:
 threads: 4                       # CPU threads per job: torch, numba, TSDF, OpenMP (= the cores SLURM gives it)
 hydra:
   launcher:
-    partition: null              # your cluster's partition (sinfo lists them); null = the cluster's default
-    account: null
+    partition: ${oc.env:LIVEPOSE_SLURM_PARTITION,null}  # your cluster's partition (sinfo lists them); null = its default
+    account: ${oc.env:LIVEPOSE_SLURM_ACCOUNT,null}
     timeout_min: 240             # per job; a learned method on one ScanNet scene needs 1-4 h on 4 cores
     cpus_per_task: ${threads}
     mem_gb: 16
