@@ -13,7 +13,7 @@ hydra:
   launcher:
     partition: ${oc.env:LIVEPOSE_SLURM_PARTITION,null}  # your cluster's partition (sinfo lists them); null = its default
     account: ${oc.env:LIVEPOSE_SLURM_ACCOUNT,null}
-    timeout_min: 240             # per job; a learned method on one ScanNet scene needs 1-4 h on 4 cores
+    timeout_min: 240             # per job: time one scene first (docs/running_the_benchmark.md, section 3)
     cpus_per_task: ${threads}
     mem_gb: 16
     gpus_per_node: 0             # no bundled method runs on a GPU yet (device=cpu)
