@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from typing import Optional
 
 __all__ = ["apply_threads"]
@@ -33,7 +34,9 @@ def apply_threads(n: Optional[int]) -> None:
     try:
         import numba
 
-        numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+        with warnings.catch_warnings():  # starting numba's pool says which threading layers it skipped
+            warnings.simplefilter("ignore", numba.NumbaWarning)
+            numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     except (ImportError, ValueError):  # pragma: no cover - numba missing or its pool is smaller
         pass
     import torch
