@@ -164,3 +164,8 @@ def test_slurm_partition_and_account_come_from_the_environment(monkeypatch):
     assert (launcher.partition, launcher.account) == ("cpu-long", "lab")
     monkeypatch.delenv("LIVEPOSE_SLURM_PARTITION")
     assert _sweep_config(["cluster=slurm"]).hydra.launcher.partition is None
+
+
+def test_a_missing_launcher_says_which_extra_brings_it(capsys):
+    assert cli.main(["run", "-m", "hydra/launcher=nosuchlauncher"]) == 1
+    assert "pip install 'livepose[cluster]'" in capsys.readouterr().err

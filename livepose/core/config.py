@@ -93,6 +93,9 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
     except (HydraException, OmegaConfBaseException) as exc:
         cause = exc.__cause__
         text = str(exc).strip() + (f" ({str(cause).strip()})" if isinstance(cause, OmegaConfBaseException) else "")
+        if "hydra/launcher/" in text and ("Could not find" in text or "Could not load" in text):
+            text = ("a hydra launcher is not installed: `pip install 'livepose[cluster]'` brings joblib, "
+                    "submitit_local / submitit_slurm and ray (docs/running_the_benchmark.md). " + text)
         raise ConfigError(text) from None
     except OSError as exc:
         raise OutputError(f"{exc.filename or prog}: {exc.strerror or exc} (hydra could not prepare the output folder)") from None
