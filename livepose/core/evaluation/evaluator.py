@@ -153,9 +153,11 @@ class OnlineEvaluator:
         """
         if not self.enabled:
             return None
+        if self.cfg.workers == -1:  # all cores: the TSDF engine's own setting (the run's `threads`)
+            return self._checkpoint(t, pred_mesh, poses)
         # the evaluation's TSDF updates are small (a 135x90 render, one frame): on eval.workers
         # threads (1 by default) they cost about a fifth less CPU than spread over every core
-        previous = set_num_threads(None if self.cfg.workers == -1 else self.cfg.workers)
+        previous = set_num_threads(self.cfg.workers)
         try:
             return self._checkpoint(t, pred_mesh, poses)
         finally:

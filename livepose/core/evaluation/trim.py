@@ -272,9 +272,10 @@ def cull_views(cameras: Sequence[Camera], boxes: np.ndarray, max_depth: float) -
 
     Why: at ``eval.stride=1`` a checkpoint has hundreds of unchanged views, and testing
     them one by one (a small numpy pipeline each) cost more than the renders it saves.
-    Returns, per camera, what :func:`pixels_seeing_boxes` returns for a view that
-    :func:`view_sees_boxes` (an empty array where it is False): the flat indices of the
-    pixels to cast again, None (cast the whole view), or an empty array (nothing to cast).
+    Returns, per camera, what :func:`pixels_seeing_boxes` returns where
+    :func:`view_sees_boxes` is True, and an empty array where it is False: the flat
+    indices of the pixels to cast again, None (cast the whole view), or an empty array
+    (nothing to cast).
     The same arithmetic as the one-view functions, so the same answers
     (tests/test_trim.py checks it).
     """

@@ -62,6 +62,8 @@ def set_num_threads(n: Optional[int]) -> int:
         raise ConfigError(f"TSDF threads: expected a positive integer or None, got {n!r}")
     previous, _N_THREADS = _N_THREADS, _default_threads() if n is None else int(n)
     return previous
+
+
 _POOL: Optional[ThreadPoolExecutor] = None
 _POOL_LOCK = threading.Lock()
 #: blocks per chunk that one thread claims at a time
