@@ -214,3 +214,13 @@ def test_cull_views_is_the_one_view_functions_batched():
             assert "some" in kinds  # the random boxes exercise partial renders
         if len(sel) == 3:
             assert kinds == {"some", "none"}
+
+
+def test_rays_of_some_pixels_are_those_rows_of_all_rays():
+    """camera_rays(..., pixels) computes only those rays, bit for bit the rows of the full set
+    (the partial re-renders rely on it to stay exact)."""
+    rng = np.random.default_rng(1)
+    for P in trajectory(8):
+        full = camera_rays(K, P, (48, 64))
+        pix = np.sort(rng.choice(48 * 64, int(rng.integers(1, 48 * 64)), replace=False))
+        assert np.array_equal(camera_rays(K, P, (48, 64), pix), full[pix])

@@ -67,13 +67,17 @@ def _camera_dirs(K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return dirs
 
 
-def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], pixels: Optional[np.ndarray] = None) -> np.ndarray:
     """(H*W, 6) float32 rays (origin, direction) in world coordinates, one per pixel centre.
 
     Directions have camera-z component 1, so a hit distance is the pixel's z-depth.
     ``pose`` is camera-to-world (metres, OpenCV axes: x right, y down, z forward).
+    ``pixels`` (flat indices): only those rays, (n, 6), the same values as the rows of
+    the full set (tests/test_trim.py), without computing the others.
     """
     dirs_cam = _camera_dirs(K, hw)
+    if pixels is not None:
+        dirs_cam = dirs_cam[pixels]
     R, c = pose[:3, :3], pose[:3, 3]
     rays = np.empty((len(dirs_cam), 6), dtype=np.float32)
     rays[:, :3] = c
@@ -110,7 +114,7 @@ def iter_depths(
         chunk = cameras[b : b + per_batch]
         chunk_pixels = pixels[b : b + per_batch]
         rays = np.concatenate(
-            [camera_rays(K, P, hw) if pix is None else camera_rays(K, P, hw)[pix] for (K, P, hw), pix in zip(chunk, chunk_pixels)]
+            [camera_rays(K, P, hw, pix) for (K, P, hw), pix in zip(chunk, chunk_pixels)]
         )
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
