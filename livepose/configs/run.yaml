@@ -8,6 +8,7 @@ defaults:
   - strategy: deintegrate       # strategy=no_updates | reintegrate | from_scratch
   - filter: default             # filter.update_threshold_m=0.45 filter.bundle_size=9 ...
   - eval: default               # eval.stride=4 (fast, approximate) eval.trim=false ...
+  - viewer: none                # viewer=rerun viewer.save=run.rrd | viewer.spawn=true | viewer.serve=true (docs/viewer.md)
   - optional experiment: null   # experiment=table1 | table2 | ablation_threshold | ... (configs/experiment/, a sweep each)
   - optional cluster: null      # cluster=local (joblib, all cores) | slurm (submitit): pip install livepose[cluster]
   - optional local: default     # git-ignored machine settings (configs/local/default.yaml); missing is fine
@@ -16,7 +17,8 @@ defaults:
 seed: 0
 max_frames: null                # stop after this many frames (quick looks); null = whole sequence
 device: cpu                     # cpu (cuda | cuda:N are refused: no method runs on a GPU yet)
-save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory
+save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory | checkpoints: also a
+                                # numbered pair per checkpoint in checkpoint_meshes/ | false
 resume: null                    # path of a session checkpoint (or its run folder) to resume from
 checkpoint_every: 0             # save a session checkpoint every N time steps (0 = never)
 overwrite: false                # a folder that already holds a run: true replaces it (atomically, when the new one is

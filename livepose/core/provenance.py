@@ -5,7 +5,7 @@ results (:func:`result_inputs`), with the inputs that a config value only points
 made explicit: the dataset folder resolved to an absolute path, the pose-stream file
 and the method's weights file named by path *and* content hash. It leaves out what
 cannot change a result: hydra's own keys, output folders, ``resume``,
-``checkpoint_every``, ``save_meshes``, ``warmup``, ``overwrite``, ``threads``, thread and worker
+``checkpoint_every``, ``save_meshes``, ``warmup``, ``overwrite``, ``threads``, the ``viewer``, thread and worker
 counts, caches and the methods' training settings (:data:`NON_RESULT_KEYS`,
 :data:`NON_RESULT_NODE_KEYS`).
 
@@ -37,7 +37,8 @@ __all__ = [
 ]
 
 #: top-level run keys that do not change what a run computes
-NON_RESULT_KEYS = frozenset({"hydra", "resume", "checkpoint_every", "save_meshes", "warmup", "overwrite", "threads"})
+NON_RESULT_KEYS = frozenset({"hydra", "resume", "checkpoint_every", "save_meshes", "warmup", "overwrite", "threads",
+                             "viewer"})
 #: keys of a group node that do not change what a run computes (threads, workers, caches, training settings)
 NON_RESULT_NODE_KEYS: Mapping[str, frozenset] = {
     "eval": frozenset({"workers", "depth_cache_mb"}),

@@ -42,6 +42,8 @@ from livepose.core.errors import ConfigError, DataFormatError, LiveposeError, Ou
 from livepose.core.scheduler import Event, LazyFrame, OnlineSession, make_strategy
 from livepose.core.method_keys import check_method_keys
 from livepose.core.validation import check_keys, node_from_config, setting
+from livepose.core.viewer import make_viewer, viewer_config
+from livepose.core.viewer.meshes import MESH_SEQUENCE_DIR, CheckpointMeshes
 
 __all__ = ["run_online", "run_settings", "RunSettings", "RunFolder", "CHECKPOINT_FILE", "METRICS_FILE", "METRIC_KEYS",
            "RESULT_FILES", "STAGING_DIR"]
@@ -62,7 +64,7 @@ STAGING_DIR = ".livepose-staging"
 HYDRA_COPY = Path(".hydra") / "livepose-run"
 _HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")
 METRIC_KEYS = ("acc", "comp", "chamfer", "prec", "recall", "fscore")
-CONFIG_GROUPS = ("dataset", "posestream", "method", "strategy", "filter", "eval")
+CONFIG_GROUPS = ("dataset", "posestream", "method", "strategy", "filter", "eval", "viewer")
 _RESUME_FORMAT = "livepose-run-2"
 _CSV_HEAD = ["t", "kinds", "n_new", "n_update", "latency_ms"]
 
@@ -77,7 +79,9 @@ class RunSettings:
     seed: int = setting(0, "seeds numpy and torch (and, by default, the simulated pose stream)")
     max_frames: Optional[int] = setting(None, "stop after this many frames; null = the whole sequence", ge=1)
     device: str = setting("cpu", "cpu | cuda | cuda:N (no bundled method runs on a GPU yet)")
-    save_meshes: bool = setting(True, "write mesh_final.ply and gt_final.ply")
+    save_meshes: Union[bool, Literal["checkpoints"]] = setting(
+        True, "true: mesh_final.ply and gt_final.ply | checkpoints: also a numbered pair per checkpoint "
+        "(checkpoint_meshes/) | false")
     resume: Optional[str] = setting(None, "a session checkpoint, or the run folder holding one, to continue from")
     checkpoint_every: int = setting(0, "save a session checkpoint every N time steps (0 = never)", ge=0)
     align_gravity: Union[bool, Literal["auto"]] = setting("auto", "rotate the scene so its up is +z: true | false | auto")
@@ -227,6 +231,7 @@ class RunFolder:
                     os.replace(src / name, self.path / name)
                 elif name != METRICS_FILE:
                     (self.path / name).unlink(missing_ok=True)  # the old run's, not written by this one
+            _replace_folder(src / MESH_SEQUENCE_DIR, self.path / MESH_SEQUENCE_DIR)
             if (src / ".hydra").is_dir():
                 shutil.rmtree(self.path / HYDRA_COPY, ignore_errors=True)
                 self._copy_hydra(src / ".hydra", self.path / HYDRA_COPY)
@@ -243,6 +248,14 @@ def _resume_path(value: Any) -> Path:
     if not path.is_file():
         raise DataFormatError(f"resume={value}: no session checkpoint there (expected a file or a run directory with {CHECKPOINT_FILE})")
     return path
+
+
+def _replace_folder(new: Path, old: Path) -> None:
+    """The staged run's folder replaces the old run's (which goes when the new run wrote none)."""
+    if old.is_dir():
+        shutil.rmtree(old)
+    if new.is_dir():
+        os.replace(new, old)
 
 
 # ----------------------------------------------------------------------------- setup
@@ -404,12 +417,13 @@ def _setup(cfg: Any, settings: RunSettings) -> _Setup:
 
 
 def _check_nodes(cfg: Any) -> None:
-    """The filter and eval nodes, checked before any data is read (``eval.workers=0``, a misspelt key)."""
+    """The filter, eval and viewer nodes, checked before any data is read (``eval.workers=0``, a misspelt key)."""
     from livepose.core.evaluation import eval_config
     from livepose.core.scheduler.filter import FilterConfig
 
     FilterConfig.from_cfg(get(cfg, "filter"))
     eval_config(get(cfg, "eval"))
+    viewer_config(get(cfg, "viewer"))
 
 
 def _seed_everything(seed: int) -> None:
@@ -578,6 +592,7 @@ def run_online(
     resume_path = _resume_path(settings.resume) if settings.resume else None  # fail before any data is read
     _check_nodes(cfg)
     state = folder.precheck(settings, resume_path)
+    viewers = make_viewer(get(cfg, "viewer"))  # viewer=none: [] (rerun is not imported)
     saved = _read_run_checkpoint(resume_path) if resume_path is not None else None
     _seed_everything(settings.seed)
     setup = _setup(cfg, settings)
@@ -604,7 +619,8 @@ def run_online(
     ctx = RunContext(cfg=cfg, out_dir=folder.path, dataset=setup.dataset, session=setup.session, evaluator=evaluator,
                      method=setup.method_name, strategy=setup.strategy.name, n_frames=setup.n, start_t=start_t,
                      fingerprint=setup.fingerprint, rows=runlog.rows)
-    hooks = [*callbacks, *([StepFunction(on_step)] if on_step is not None else [])]
+    outputs = [CheckpointMeshes(work / MESH_SEQUENCE_DIR)] if settings.save_meshes == "checkpoints" else []
+    hooks = [*callbacks, *outputs, *viewers, *([StepFunction(on_step)] if on_step is not None else [])]
     track_changes = any(not isinstance(h, StepFunction) for h in hooks)  # BundleChange poses cost a little per step
     for hook in hooks:
         _call(hook, "on_run_start", ctx)

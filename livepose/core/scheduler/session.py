@@ -195,6 +195,13 @@ class OnlineSession:
     def bundles(self) -> dict[int, BundleRecord]:
         return self._bundles
 
+    def keyframe(self, index: int) -> Frame:
+        """The kept :class:`Frame` of keyframe ``index`` (read once; viewers show it without reading it again)."""
+        try:
+            return self._frames[int(index)]
+        except KeyError:
+            raise KeyError(f"frame {index} is no keyframe of this session") from None
+
     @property
     def n_keyframes(self) -> int:
         return len(self._keyframes)
