@@ -294,3 +294,40 @@ def test_the_caption_says_how_the_runs_were_evaluated():
     mixed = stride_note([{"eval_stride": 1}, {"eval_stride": 4}, {"eval_stride": 4}, {}])
     assert "differs between runs: 1 (1 run(s)), 4 (2 run(s)), unknown (1 run(s))" in mixed
     assert stride_note([{"eval_enabled": False}]) == ""
+
+
+def test_plot_labels_are_unique_markers_differ_by_strategy_and_the_y_range_fits(tmp_path):
+    from livepose.core.commands import report
+    from livepose.core.evaluation.rundir import find_runs
+
+    _write_run(tmp_path / "a" / "run1", "deintegrate", update_ts=(20, 30))
+    _write_run(tmp_path / "b" / "run2", "deintegrate", update_ts=(20,))  # a repeat of the same configuration
+    _write_run(tmp_path / "c" / "run3", "reintegrate", update_ts=(30,))
+    _write_run(tmp_path / "d" / "run4", "no_updates", update_ts=(20,))
+    events = (tmp_path / "d" / "run4" / "events.jsonl").read_text().replace('"kind": "skipped"', '"kind": "skipped", "reason": "strategy"')
+    (tmp_path / "d" / "run4" / "events.jsonl").write_text(events)
+    curves = report.panel_curves(find_runs([tmp_path]))
+    labels = [c.label for c in curves]
+    assert len(set(labels)) == len(labels) == 4
+    assert labels[:2] == ["No updates", "Re-integration"] and labels[2:] == ["De-integration (run1)", "De-integration (run2)"]
+    markers = {c.strategy: c.marker for c in curves}
+    assert len(set(markers.values())) == 3  # one symbol per strategy, the same for both de-integration runs
+    assert {c.label: [t for t, _ in c.events] for c in curves} == {
+        "No updates": [20], "Re-integration": [30], "De-integration (run1)": [20, 30], "De-integration (run2)": [20]}
+    lo, hi = report.y_range(curves)
+    values = [f for c in curves for f in c.fscores]
+    assert 0 <= lo < min(values) and max(values) < hi <= 1 and hi - lo < 0.5  # fitted, not 0..1
+    assert report.plot_fscore_over_time(find_runs([tmp_path]), tmp_path / "p.png") == 4
+
+
+def test_plot_variant_labels_name_the_setting_that_differs(tmp_path):
+    from livepose.core.commands import report
+    from livepose.core.evaluation.rundir import find_runs
+
+    for name, threshold in (("t1", 0.3), ("t2", 0.45)):
+        d = _write_run(tmp_path / name, "deintegrate")
+        m = json.loads((d / "metrics.json").read_text())
+        m["fingerprint_inputs"] = {"filter.update_threshold_m": threshold}
+        (d / "metrics.json").write_text(json.dumps(m))
+    labels = [c.label for c in report.panel_curves(find_runs([tmp_path]))]
+    assert labels == ["De-integration [filter.update_threshold_m=0.3]", "De-integration [filter.update_threshold_m=0.45]"]

@@ -15,6 +15,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -158,3 +159,16 @@ def test_save_meshes_checkpoints_writes_a_numbered_pair_per_checkpoint(tmp_path)
     final = trimesh.load(tmp_path / "run" / "mesh_final.ply")
     assert len(last.vertices) == len(final.vertices)  # the last checkpoint's mesh is the final one here
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["n_checkpoints"] == len(index)
+
+
+def test_vertex_normals_agree_with_trimesh_on_a_smooth_surface():
+    from livepose.core.viewer.rerun_viewer import vertex_normals
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    normals = vertex_normals(sphere.vertices, sphere.faces)
+    assert normals.shape == sphere.vertices.shape and normals.dtype.name == "float32"
+    assert (normals * sphere.vertex_normals).sum(axis=1).min() > 0.999
+    # radial on a sphere, and a vertex without faces gets a zero normal, not NaN
+    assert (normals * (sphere.vertices / 0.5)).sum(axis=1).min() > 0.999
+    lonely = vertex_normals([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]], [[0, 1, 2]])
+    assert np.allclose(lonely[:3], [[0, 0, 1]] * 3) and (lonely[3] == 0).all()

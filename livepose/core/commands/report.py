@@ -15,7 +15,9 @@ Reads every metrics.json under the given run or multirun directories and writes,
   the table says how many runs and scenes, and the evaluation's ``eval.stride`` (1: every
   frame, the paper's Eq. 1; larger: a fast approximation);
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
-  strategy, one panel per method and scene, update events (events.jsonl) marked.
+  run, one panel per method and scene, labelled by strategy and the settings that tell the
+  panel's runs apart, update events (events.jsonl) marked with one symbol per strategy
+  (for no_updates: the updates it ignored), the y-axis fitted to the scores.
 
 The table is printed too.
 """
@@ -26,6 +28,7 @@ import argparse
 import csv
 import sys
 from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -45,6 +48,78 @@ def write_csv(rows: Sequence[dict], path: Path) -> None:
             w.writerow(["" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r[k]) for k in CSV_COLUMNS])
 
 
+#: the update-event marker of each strategy's curve (plugins' strategies get the fallback)
+UPDATE_MARKERS = {"reintegrate": "^", "deintegrate": "v", "from_scratch": "s", "perfect_deintegrate": "D",
+                  "no_updates": "x"}
+_FALLBACK_MARKERS = ("P", "*", "h", "<", ">")
+_LINE_STYLES = ("-", "--", "-.", ":")
+
+
+@dataclass
+class Curve:
+    """One run's F-score line in a panel of the plot."""
+
+    label: str
+    strategy: str
+    ts: list[int]
+    fscores: list[float]
+    marker: str
+    #: (t, F-score) at the update events: the checkpoints where the strategy applied an update
+    #: (de-/re-integration, a rebuild) or, for ``no_updates``, ignored one
+    events: list[tuple[int, float]] = field(default_factory=list)
+    folder: str = ""  # the run folder's name
+
+
+def panel_curves(group: Sequence[RunDir]) -> list[Curve]:
+    """The curves of one panel (runs of one method and scene), in strategy order.
+
+    Labels are the strategy's name plus, in brackets, the settings that tell the panel's runs
+    apart (other weights, another threshold, another seed); runs with equal settings (repeats)
+    get their folder's name, so no two legend entries are alike.
+    """
+    order = list(STRATEGY_LABELS)
+    group = sorted(group, key=lambda r: (order.index(r.metrics["strategy"]) if r.metrics["strategy"] in order else len(order), str(r.path)))
+    variants = variant_labels([r.metrics for r in group])
+    curves: list[Curve] = []
+    other_markers = iter(_FALLBACK_MARKERS * 10)
+    markers: dict[str, str] = {}
+    for run, variant in zip(group, variants):
+        ck = [c for c in (run.checkpoints or []) if c.get("fscore") is not None]
+        if not ck:
+            continue
+        strategy = str(run.metrics["strategy"])
+        label = STRATEGY_LABELS.get(strategy, strategy) + (f" [{variant}]" if variant else "")
+        if strategy not in markers:
+            markers[strategy] = UPDATE_MARKERS.get(strategy) or next(other_markers)
+        ts = [int(c["t"]) for c in ck]
+        fs = [float(c["fscore"]) for c in ck]
+        if strategy == "no_updates":
+            times = {int(e["t"]) for e in run.events if e.get("kind") == "skipped" and e.get("reason") == "strategy"}
+        else:
+            times = set(run.update_times)
+        curves.append(Curve(label, strategy, ts, fs, markers[strategy], [(t, f) for t, f in zip(ts, fs) if t in times],
+                            run.path.name))
+    same_label: dict[str, list[Curve]] = {}
+    for c in curves:
+        same_label.setdefault(c.label, []).append(c)
+    for label, same in same_label.items():
+        names = [c.folder for c in same]
+        if len(same) > 1:  # repeats of one configuration: told apart by folder (or by number)
+            for i, c in enumerate(same):
+                c.label = f"{label} ({names[i]})" if len(set(names)) == len(names) else f"{label} (#{i + 1})"
+    return curves
+
+
+def y_range(curves: Sequence[Curve]) -> tuple[float, float]:
+    """A y-range that fits every F-score of the panel with a margin, inside [0, 1]."""
+    values = [f for c in curves for f in c.fscores]
+    if not values:
+        return 0.0, 1.0
+    lo, hi = min(values), max(values)
+    pad = max(0.02, 0.08 * (hi - lo))
+    return max(0.0, lo - pad), min(1.0, hi + pad)
+
+
 def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     """One panel per (method, dataset, scene), one line per run (strategy); returns the number of lines."""
     import matplotlib
@@ -53,42 +128,34 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
     import matplotlib.pyplot as plt
 
     panels: "OrderedDict[tuple[str, str, str], list[RunDir]]" = OrderedDict()
-    variants = {id(r): v for r, v in zip(runs, variant_labels([r.metrics for r in runs]))}
     for run in runs:
         m = run.metrics
         panels.setdefault((str(m.get("method")), str(m.get("dataset", "")), str(m.get("scene", ""))), []).append(run)
     n = max(1, len(panels))
-    fig, axes = plt.subplots(n, 1, figsize=(8, 3.2 * n), squeeze=False)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 3.4 * n), squeeze=False)
     n_lines = 0
     for ax, (key, group) in zip(axes[:, 0], panels.items()):
-        order = list(STRATEGY_LABELS)
-        group = sorted(group, key=lambda r: (order.index(r.metrics["strategy"]) if r.metrics["strategy"] in order else len(order), str(r.path)))
-        styles = ("-", "--", "-.", ":")
-        for n_run, run in enumerate(group):
-            ck = [c for c in (run.checkpoints or []) if c.get("fscore") is not None]
-            if not ck:
-                continue
-            ts = [c["t"] for c in ck]
-            fs = [c["fscore"] for c in ck]
-            label = STRATEGY_LABELS.get(run.metrics["strategy"], run.metrics["strategy"])
-            if variants[id(run)]:
-                label += f" [{variants[id(run)]}]"
+        curves = panel_curves(group)
+        for i, c in enumerate(curves):
             # line styles differ so that strategies with equal scores stay visible
-            (line,) = ax.plot(ts, fs, label=label, linewidth=1.4, linestyle=styles[n_run % len(styles)])
+            (line,) = ax.plot(c.ts, c.fscores, label=c.label, linewidth=1.4, linestyle=_LINE_STYLES[i % len(_LINE_STYLES)])
             n_lines += 1
-            upd = set(run.update_times)
-            marked = [(t, f) for t, f in zip(ts, fs) if t in upd]
-            if marked:
-                ax.plot([t for t, _ in marked], [f for _, f in marked], "v", color=line.get_color(), markersize=5, linestyle="none")
+            if c.events:
+                ax.plot([t for t, _ in c.events], [f for _, f in c.events], c.marker, color=line.get_color(),
+                        markersize=6, linestyle="none", markeredgewidth=1.2)
         method, dataset, scene = key
         ax.set_title(f"{method} on {dataset}:{scene}" if dataset else f"{method} on {scene}", fontsize=10)
         ax.set_xlabel("time step (frame)")
         ax.set_ylabel("F-score")
-        ax.set_ylim(0, 1)
+        ax.set_ylim(*y_range(curves))
         ax.grid(alpha=0.3)
-        if ax.lines:
-            ax.plot([], [], "v", color="0.4", linestyle="none", label="update event")
-            ax.legend(fontsize=8, loc="lower right")
+        if curves:
+            shown = OrderedDict((c.strategy, c.marker) for c in curves if c.events)
+            for strategy, marker in shown.items():  # one legend entry per strategy's event marker
+                what = "ignored update" if strategy == "no_updates" else "update"
+                ax.plot([], [], marker, color="0.35", linestyle="none",
+                        label=f"{what} ({STRATEGY_LABELS.get(strategy, strategy)})")
+            ax.legend(fontsize=7, loc="best")
         else:
             ax.text(0.5, 0.5, "no checkpoints.csv with F-scores", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
