@@ -146,7 +146,7 @@ class RerunViewer(RunCallback):
         if c.spawn:
             rec.spawn(port=c.grpc_port, connect=False)
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{c.grpc_port}/proxy"))
-        rec.set_sinks(*sinks)
+        rec.set_sinks(*sinks, default_blueprint=self.blueprint())
         if c.serve:
             rr.serve_web_viewer(web_port=c.web_port, open_browser=False, connect_to=server.uri)
             log.info("viewer: web viewer on http://localhost:%d (data on %s)", c.web_port, server.uri)
@@ -216,6 +216,23 @@ class RerunViewer(RunCallback):
                 self.rec.disconnect()
 
     # ------------------------------------------------------------------ parts
+
+    def blueprint(self) -> Any:
+        """The default layout: the prediction's 3D view (and the live GT's beside it), the metric
+        and latency plots, the event log. The viewer's own panels can change it."""
+        import rerun.blueprint as rrb
+
+        views = [rrb.Spatial3DView(name="prediction, cameras, updates", origin="world",
+                                   contents=["+ /world/**", "- /world/ground_truth"])]
+        if self.cfg.gt_mesh:
+            views.append(rrb.Spatial3DView(name="live ground truth", origin="world",
+                                           contents=["+ /world/**", "- /world/prediction", "- /world/keyframes/**"]))
+        side = rrb.Vertical(
+            rrb.TimeSeriesView(name="metrics per checkpoint", origin="metrics"),
+            rrb.TimeSeriesView(name="latency per checkpoint (ms)", origin="latency"),
+            rrb.TextLogView(name="bundle events", origin="events"),
+        )
+        return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*views), side, column_shares=[3, 2]), collapse_panels=False)
 
     def _set_time(self, t: int, checkpoint: int) -> None:
         """Stamp what follows with time step ``t`` and checkpoint index ``checkpoint``.
