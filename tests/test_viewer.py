@@ -172,3 +172,39 @@ def test_vertex_normals_agree_with_trimesh_on_a_smooth_surface():
     assert (normals * (sphere.vertices / 0.5)).sum(axis=1).min() > 0.999
     lonely = vertex_normals([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]], [[0, 1, 2]])
     assert np.allclose(lonely[:3], [[0, 0, 1]] * 3) and (lonely[3] == 0).all()
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_the_must_show_command_on_the_hololens_sample(hololens_dir, tmp_path):
+    """`livepose run dataset=dvmvs dataset.root=... viewer=rerun viewer.save=run.rrd` (the first 150 frames;
+    docs/viewer.md has the whole sequence's figures)."""
+    from livepose.core import cli
+
+    rrd = tmp_path / "run.rrd"
+    out = tmp_path / "run"
+    assert cli.main(["run", "dataset=dvmvs", f"dataset.root={hololens_dir}", "viewer=rerun", f"viewer.save={rrd}",
+                     "max_frames=150", f"hydra.run.dir={out}"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    rows = rrd_rows(rrd)
+    assert len([r for r in rows["/world/prediction"] if "Mesh3D:vertex_positions" in r]) == m["n_checkpoints"] >= 5
+    pinholes = [e for e, rs in rows.items() if any("Pinhole:image_from_camera" in r for r in rs)]
+    transforms = [e for e, rs in rows.items() if any("Transform3D:translation" in r for r in rs)]
+    assert len(pinholes) == len(transforms) == m["n_keyframes"]
+    assert len(rows["/metrics/fscore"]) == m["n_checkpoints"] - m["n_unscored_checkpoints"]
+    assert rows["/world/ground_truth"] and rows["/world"]  # the world's up axis (y-up here) is logged
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_bench_viewer_prints_a_table_then_one_json_line(hololens_dir, tmp_path, capsys):
+    from livepose.core.commands import bench
+
+    assert bench.main(["viewer", "reps=1", f"dataset.root={hololens_dir}", "max_frames=40", "--out", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert any("viewer overhead: wall" in line for line in lines)
+    result = json.loads(lines[-1])
+    assert result["bench"] == "viewer" and result["same_fscore"] is True
+    for key in ("wall_s_none", "wall_s_rerun", "cpu_s_none", "cpu_s_rerun", "viewer_hooks_s", "rrd_mb"):
+        assert result[key] > 0, key
+    assert (tmp_path / "run_0.rrd").is_file() and (tmp_path / "none_0" / "metrics.json").is_file()

@@ -228,7 +228,10 @@ class RerunViewer(RunCallback):
             views.append(rrb.Spatial3DView(name="live ground truth", origin="world",
                                            contents=["+ /world/**", "- /world/prediction", "- /world/keyframes/**"]))
         side = rrb.Vertical(
-            rrb.TimeSeriesView(name="metrics per checkpoint", origin="metrics"),
+            rrb.TimeSeriesView(name="F-score, precision, recall", origin="metrics",
+                               contents=["/metrics/fscore", "/metrics/prec", "/metrics/recall"]),
+            rrb.TimeSeriesView(name="Chamfer, accuracy, completeness (m)", origin="metrics",
+                               contents=["/metrics/chamfer", "/metrics/acc", "/metrics/comp"]),
             rrb.TimeSeriesView(name="latency per checkpoint (ms)", origin="latency"),
             rrb.TextLogView(name="bundle events", origin="events"),
         )
