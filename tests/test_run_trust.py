@@ -226,7 +226,7 @@ def test_unscored_checkpoints_are_counted_and_left_out_of_the_means():
     ("checkpoint_every=abc", r"checkpoint_every: expected an integer >= 0, got 'abc'"),
     ("checkpoint_every=-1", r"checkpoint_every: expected an integer >= 0, got -1"),
     ("max_frames=0", r"max_frames: expected an integer >= 1 or null, got 0"),
-    ("save_meshes=maybe", r"save_meshes: expected true or false, got 'maybe'"),
+    ("save_meshes=maybe", r"save_meshes: expected true or false or 'checkpoints', got 'maybe'"),
     ("align_gravity=sideways", r"align_gravity: expected true or false or 'auto', got 'sideways'"),
     ("overwrite=1", r"overwrite: expected true or false, got 1"),
     ("+max_frame=5", r"unknown key max_frame; valid keys: align_gravity, checkpoint_every, dataset, device"),
