@@ -208,3 +208,16 @@ def test_bench_viewer_prints_a_table_then_one_json_line(hololens_dir, tmp_path, 
     for key in ("wall_s_none", "wall_s_rerun", "cpu_s_none", "cpu_s_rerun", "viewer_hooks_s", "rrd_mb"):
         assert result[key] > 0, key
     assert (tmp_path / "run_0.rrd").is_file() and (tmp_path / "none_0" / "metrics.json").is_file()
+
+
+def test_an_overwrite_replaces_the_old_runs_mesh_sequence(tmp_path):
+    out = tmp_path / "run"
+    run_online(_cfg("save_meshes=checkpoints", "dataset.n_frames=24"), out)
+    old = sorted(p.name for p in (out / "checkpoint_meshes").iterdir())
+    (out / "checkpoint_meshes" / "mesh_0099.ply").write_text("a stale file of the old run\n")
+    m = run_online(_cfg("save_meshes=checkpoints", "dataset.n_frames=12", "overwrite=true"), out)
+    new = sorted(p.name for p in (out / "checkpoint_meshes").iterdir())
+    assert len(new) == 2 * m["n_checkpoints"] + 1 < len(old) and "mesh_0099.ply" not in new
+    assert not (out / ".livepose-staging").exists()
+    run_online(_cfg("dataset.n_frames=12", "filter.bundle_size=3", "overwrite=true"), out)  # no sequence this time
+    assert not (out / "checkpoint_meshes").exists()
