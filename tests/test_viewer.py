@@ -221,3 +221,16 @@ def test_an_overwrite_replaces_the_old_runs_mesh_sequence(tmp_path):
     assert not (out / ".livepose-staging").exists()
     run_online(_cfg("dataset.n_frames=12", "filter.bundle_size=3", "overwrite=true"), out)  # no sequence this time
     assert not (out / "checkpoint_meshes").exists()
+
+
+def test_the_mesh_is_extracted_once_per_checkpoint_for_the_evaluator_and_the_viewer(tmp_path, monkeypatch):
+    from livepose.plugins.rgbd.method import RGBDReconstruction
+
+    calls = []
+    original = RGBDReconstruction.extract_mesh
+    monkeypatch.setattr(RGBDReconstruction, "extract_mesh", lambda self: calls.append(1) or original(self))
+    m = run_online(_cfg("viewer=rerun", f"viewer.save={tmp_path / 'r.rrd'}", "save_meshes=checkpoints",
+                        "dataset.n_frames=24"), tmp_path / "run")
+    # the evaluator, the viewer and checkpoint_meshes/ share one extraction per checkpoint; the final export
+    # reuses the last one (no step changed the reconstruction after it)
+    assert len(calls) == m["n_checkpoints"] >= 2

@@ -141,6 +141,7 @@ class OnlineSession:
         self._bundles: dict[int, BundleRecord] = {}
         self._timer = _Timer()
         self.counts = {"new": 0, "update": 0, "skipped": 0}
+        self._mesh: Optional[tuple[Reconstruction, Any]] = None  # (the reconstruction, its mesh) of this step
 
     # ------------------------------------------------------------------ inputs
 
@@ -184,8 +185,14 @@ class OnlineSession:
         return out
 
     def mesh(self):
-        """The reconstruction's current surface (``trimesh.Trimesh``, world coordinates, metres)."""
-        return self.reconstruction.extract_mesh()
+        """The reconstruction's current surface (``trimesh.Trimesh``, world coordinates, metres).
+
+        Extracted once until the reconstruction changes (a step with events, a load): the
+        evaluator, a viewer and the final export share it (do not modify it; copy it first).
+        """
+        if self._mesh is None or self._mesh[0] is not self.reconstruction:
+            self._mesh = (self.reconstruction, self.reconstruction.extract_mesh())
+        return self._mesh[1]
 
     @property
     def keyframes(self) -> list[int]:
@@ -232,6 +239,8 @@ class OnlineSession:
         events.extend(self._updates())
         for event in events:
             self.counts[event.kind] += 1
+        if events:  # the strategy ran: whatever it did to the reconstruction, the mesh is extracted again
+            self._mesh = None
         return events
 
     def _valid_pose(self, index: int) -> Optional[np.ndarray]:
@@ -375,6 +384,7 @@ class OnlineSession:
     def _integrate(self, bundle: Bundle) -> None:
         if len(bundle) == 0:
             return
+        self._mesh = None
         with self._timer:
             self.parts.integrator.integrate(self.reconstruction, bundle)
         self._bundles[bundle.bundle_id].contributions.append(
@@ -386,6 +396,7 @@ class OnlineSession:
             return
         if self.parts.deintegrator is None:
             raise ConfigError(f"strategy {self.strategy.name!r} de-integrates, but the method has no de-integrator")
+        self._mesh = None
         with self._timer:
             self.parts.deintegrator.deintegrate(self.reconstruction, bundle)
         record = self._bundles[bundle.bundle_id]
@@ -484,6 +495,7 @@ class OnlineSession:
         for name, value in restored.items():
             setattr(self, name, value)
         self.reconstruction = reconstruction
+        self._mesh = None
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the session (reconstruction state, poses, keyframes, integrated-pose records) to ``path``.
