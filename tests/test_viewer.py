@@ -234,3 +234,23 @@ def test_the_mesh_is_extracted_once_per_checkpoint_for_the_evaluator_and_the_vie
     # the evaluator, the viewer and checkpoint_meshes/ share one extraction per checkpoint; the final export
     # reuses the last one (no step changed the reconstruction after it)
     assert len(calls) == m["n_checkpoints"] >= 2
+
+
+def test_a_resumed_run_records_from_the_resume_point_and_goes_on_counting_checkpoints(tmp_path):
+    out = tmp_path / "run"
+
+    def kill(t, events):
+        if t == 25:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_online(_cfg("checkpoint_every=10"), out, on_step=kill)
+    rrd = tmp_path / "resumed.rrd"
+    m = run_online(_cfg("checkpoint_every=10", f"resume={out}", "viewer=rerun", f"viewer.save={rrd}"), out)
+    checkpoints = list(csv.DictReader((out / "checkpoints.csv").open()))
+    later = [k for k, c in enumerate(checkpoints) if int(c["t"]) >= 20]  # the checkpoint was saved after t=19
+    rows = rrd_rows(rrd)
+    meshes = [r for r in rows["/world/prediction"] if "Mesh3D:vertex_positions" in r]
+    assert later and [int(r["checkpoint"]) for r in meshes] == later and len(checkpoints) == m["n_checkpoints"]
+    # the keyframes the resumed session holds are shown from the start
+    assert sum(any("Pinhole:image_from_camera" in r for r in rs) for rs in rows.values()) == m["n_keyframes"]

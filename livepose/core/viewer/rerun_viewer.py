@@ -160,13 +160,13 @@ class RerunViewer(RunCallback):
         self._n_checkpoint = len(ctx.rows)  # a resumed run goes on counting
         if n_views:  # a resumed session: show what it holds already
             self._set_time(max(ctx.start_t - 1, 0), checkpoint=max(self._n_checkpoint - 1, 0))
-            self._log_new_keyframes(ctx, max(ctx.start_t - 1, 0))
+            self._log_new_keyframes(ctx)
         self.seconds += time.perf_counter() - start
 
     def on_step(self, ctx: RunContext, t: int, events: list[Event]) -> None:
         start = time.perf_counter()
         self._set_time(t, checkpoint=self._n_checkpoint - 1 if t == self._checkpoint_t else self._n_checkpoint)
-        self._log_new_keyframes(ctx, t)
+        self._log_new_keyframes(ctx)
         current = ctx.session.current_poses(t + 1)
         self._log_moved_cameras(ctx, current)
         centres = current[:, :3, 3]
@@ -261,7 +261,7 @@ class RerunViewer(RunCallback):
             kwargs["albedo_factor"] = (200, 200, 200, 255)
         return rr.Mesh3D(vertex_positions=vertices, triangle_indices=faces, **kwargs)
 
-    def _log_new_keyframes(self, ctx: RunContext, t: int) -> None:
+    def _log_new_keyframes(self, ctx: RunContext) -> None:
         """Pinhole + decimated image of every keyframe selected since the last call."""
         keyframes = ctx.session.keyframes
         for v in keyframes[self._known_keyframes:]:
@@ -281,7 +281,7 @@ class RerunViewer(RunCallback):
 
     def _log_moved_cameras(self, ctx: RunContext, current: np.ndarray) -> None:
         """A Transform3D for each keyframe whose current pose moved since it was last logged."""
-        views = np.array([v for v in ctx.session.keyframes if v < len(current)], dtype=np.int64)
+        views = np.array(ctx.session.keyframes, dtype=np.int64)  # all <= t: ``current`` covers them
         if not len(views):
             return
         n_old = len(self._logged)
