@@ -141,8 +141,9 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
             (line,) = ax.plot(c.ts, c.fscores, label=c.label, linewidth=1.4, linestyle=_LINE_STYLES[i % len(_LINE_STYLES)])
             n_lines += 1
             if c.events:
+                # hollow: the symbols of strategies whose curves coincide stay visible inside each other
                 ax.plot([t for t, _ in c.events], [f for _, f in c.events], c.marker, color=line.get_color(),
-                        markersize=6, linestyle="none", markeredgewidth=1.2)
+                        markersize=7, linestyle="none", markeredgewidth=1.4, markerfacecolor="none")
         method, dataset, scene = key
         ax.set_title(f"{method} on {dataset}:{scene}" if dataset else f"{method} on {scene}", fontsize=10)
         ax.set_xlabel("time step (frame)")
@@ -153,7 +154,7 @@ def plot_fscore_over_time(runs: Sequence[RunDir], path: Path) -> int:
             shown = OrderedDict((c.strategy, c.marker) for c in curves if c.events)
             for strategy, marker in shown.items():  # one legend entry per strategy's event marker
                 what = "ignored update" if strategy == "no_updates" else "update"
-                ax.plot([], [], marker, color="0.35", linestyle="none",
+                ax.plot([], [], marker, color="0.35", linestyle="none", markerfacecolor="none", markeredgewidth=1.4,
                         label=f"{what} ({STRATEGY_LABELS.get(strategy, strategy)})")
             ax.legend(fontsize=7, loc="best")
         else:
