@@ -306,12 +306,12 @@ class RerunViewer(RunCallback):
                                              f"({e.latency_ms:.0f} ms)", level=rr.TextLogLevel.INFO))
             elif e.kind == "update":
                 action = STRATEGY_ACTIONS.get(ctx.strategy, f"strategy {ctx.strategy}")
-                rec.log("events", rr.TextLog(f"bundle {e.bundle_id} update: {action} (moved {e.update_distance:.2f} m, "
+                rec.log("events", rr.TextLog(f"bundle {e.bundle_id} update: {action} (views moved {e.update_distance:.2f} m in all, "
                                              f"{e.latency_ms:.0f} ms)", level=rr.TextLogLevel.WARN))
             else:
                 why = STRATEGY_ACTIONS["no_updates"] if e.reason == "strategy" else f"carried over ({e.reason})"
-                rec.log("events", rr.TextLog(f"bundle {e.bundle_id} update not applied: {why} (moved "
-                                             f"{e.update_distance:.2f} m)", level=rr.TextLogLevel.DEBUG))
+                rec.log("events", rr.TextLog(f"bundle {e.bundle_id} update not applied: {why} (views moved "
+                                             f"{e.update_distance:.2f} m in all)", level=rr.TextLogLevel.DEBUG))
         if moved:
             stale_strips, new_strips, origins, vectors = [], [], [], []
             for change in moved:
