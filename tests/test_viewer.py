@@ -72,8 +72,9 @@ def test_the_recording_has_a_mesh_per_checkpoint_the_cameras_and_the_scalars(rec
     meshes = [r for r in rows["/world/prediction"] if "Mesh3D:vertex_positions" in r]
     assert [int(r["checkpoint"]) for r in meshes] == list(range(m["n_checkpoints"]))
     assert [int(r["frame"]) for r in meshes] == [int(c["t"]) for c in checkpoints]
-    assert "Mesh3D:vertex_colors" in meshes[0]  # the rgbd method colours its mesh
-    assert rows["/world/ground_truth"], "the live ground truth is logged"
+    # the rgbd method colours its mesh (no normals needed); the uncoloured live GT gets normals for shading
+    assert "Mesh3D:vertex_colors" in meshes[0] and "Mesh3D:vertex_normals" not in meshes[0]
+    assert rows["/world/ground_truth"] and all("Mesh3D:vertex_normals" in r for r in rows["/world/ground_truth"])
     # every keyframe is a camera: a Pinhole below a Transform3D
     pinholes = {e for e, rs in rows.items() if any("Pinhole:image_from_camera" in r for r in rs)}
     transforms = {e for e, rs in rows.items() if any("Transform3D:translation" in r for r in rs)}
@@ -125,6 +126,7 @@ def test_a_fresh_interpreter_with_viewer_none_has_no_rerun_module(tmp_path):
     (["viewer=rerun", "viewer.save=a.rrd", "+viewer.colour=red"], r"viewer=rerun: unknown key colour; valid keys: .*camera_size"),
     (["viewer=rerun", "viewer.save=a.rrd", "viewer.image_width=2"], r"viewer.image_width: expected an integer >= 8, got 2"),
     (["viewer=rerun", "viewer.save=a.rrd", "viewer.spawn=maybe"], r"viewer.spawn: expected true or false, got 'maybe'"),
+    (["viewer=rerun", "viewer.save=a.rrd", "viewer.normals=true"], r"viewer.normals: expected 'uncoloured' \| 'all' \| 'none', got True"),
     (["viewer.name=vtk"], r"viewer=vtk: unknown viewer; valid: none, rerun"),
     (["save_meshes=every"], r"save_meshes: expected .*'checkpoints'.*got 'every'"),
 ])

@@ -9,5 +9,6 @@ grpc_port: 9876       # where spawn / serve stream the data
 gt_mesh: true         # log the live ground-truth mesh (when it changed)
 images: true          # log each keyframe's image, decimated to image_width
 image_width: 128
-normals: true         # vertex normals with the meshes (shaded surfaces)
+normals: uncoloured   # vertex normals (shaded surfaces) for meshes without colours (the live GT) | all | none
+trajectory_every: 10  # log the trajectory of current poses every N steps (and at every checkpoint)
 camera_size: 0.08     # metres from a camera's centre to its drawn image plane

@@ -35,7 +35,9 @@ class ViewerConfig:
     gt_mesh: bool = setting(True, "log the live ground-truth mesh at every checkpoint where it changed")
     images: bool = setting(True, "log each keyframe's image (downscaled to image_width) in its camera")
     image_width: int = setting(128, "keyframe images are decimated to at most this width (pixels)", ge=8)
-    normals: bool = setting(True, "log vertex normals with the meshes (shaded surfaces; costs a little per checkpoint)")
+    normals: Literal["uncoloured", "all", "none"] = setting(
+        "uncoloured", "vertex normals (shaded surfaces) for meshes without vertex colours (the live GT) | all | none")
+    trajectory_every: int = setting(10, "log the trajectory of current poses every N steps (and at every checkpoint)", ge=1)
     camera_size: float = setting(0.08, "distance of the drawn image plane from the camera centre (metres)", gt=0)
 
 

@@ -50,7 +50,7 @@ METRIC_KEYS = ("fscore", "chamfer", "acc", "comp", "prec", "recall")
 _STALE_RGB = (230, 60, 50)
 _NEW_RGB = (40, 200, 80)
 _GT_RGB = (150, 150, 160, 255)
-_POSE_EPS = 1e-4  # metres / matrix entries: a keyframe's transform is logged again only when it moved more
+_POSE_EPS = 1e-3  # metres / matrix entries (1 mm, ~0.06 deg): a keyframe's transform is logged again when it moved more
 
 
 def _world_coordinates(dataset: Any) -> Optional[Any]:
@@ -169,11 +169,12 @@ class RerunViewer(RunCallback):
         self._log_new_keyframes(ctx)
         current = ctx.session.current_poses(t + 1)
         self._log_moved_cameras(ctx, current)
-        centres = current[:, :3, 3]
-        centres = centres[np.isfinite(centres).all(axis=1)]
-        if len(centres) >= 2:
-            self.rec.log("world/trajectory", rr.LineStrips3D([centres.astype(np.float32)], radii=[0.004],
-                                                             colors=[(80, 140, 255)]))
+        if t == self._checkpoint_t or (t - ctx.start_t) % self.cfg.trajectory_every == 0 or t == ctx.n_frames - 1:
+            centres = current[:, :3, 3]
+            centres = centres[np.isfinite(centres).all(axis=1)]
+            if len(centres) >= 2:
+                self.rec.log("world/trajectory", rr.LineStrips3D([centres.astype(np.float32)], radii=[0.004],
+                                                                 colors=[(80, 140, 255)]))
         self._log_events(ctx, t)
         self.seconds += time.perf_counter() - start
 
@@ -250,15 +251,14 @@ class RerunViewer(RunCallback):
         vertices = np.asarray(mesh.vertices, dtype=np.float32)
         faces = np.asarray(mesh.faces, dtype=np.uint32).reshape(-1, 3)
         kwargs: dict[str, Any] = {}
-        if len(vertices) and len(faces) and self.cfg.normals:
-            kwargs["vertex_normals"] = vertex_normals(vertices, faces)
         visual = getattr(mesh, "visual", None)
-        if rgba is None and len(vertices) and getattr(visual, "kind", None) == "vertex":
+        coloured = rgba is None and len(vertices) and getattr(visual, "kind", None) == "vertex"
+        if coloured:
             kwargs["vertex_colors"] = np.asarray(visual.vertex_colors, dtype=np.uint8)
-        elif rgba is not None or not len(vertices):
-            kwargs["albedo_factor"] = rgba or _GT_RGB
         else:
-            kwargs["albedo_factor"] = (200, 200, 200, 255)
+            kwargs["albedo_factor"] = rgba or (200, 200, 200, 255)
+        if len(faces) and (self.cfg.normals == "all" or (self.cfg.normals == "uncoloured" and not coloured)):
+            kwargs["vertex_normals"] = vertex_normals(vertices, faces)
         return rr.Mesh3D(vertex_positions=vertices, triangle_indices=faces, **kwargs)
 
     def _log_new_keyframes(self, ctx: RunContext) -> None:
