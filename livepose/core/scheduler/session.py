@@ -141,7 +141,7 @@ class OnlineSession:
         self._bundles: dict[int, BundleRecord] = {}
         self._timer = _Timer()
         self.counts = {"new": 0, "update": 0, "skipped": 0}
-        self._mesh: Optional[tuple[Reconstruction, Any]] = None  # (the reconstruction, its mesh) of this step
+        self._mesh: Optional[tuple[Reconstruction, Any]] = None  # (the reconstruction, its mesh) until it changes
 
     # ------------------------------------------------------------------ inputs
 
