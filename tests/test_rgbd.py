@@ -94,7 +94,8 @@ def test_missing_depth_is_a_clear_error(parts):
         parts.integrator.integrate(parts.new_reconstruction(), bundle(3, [frame]))
 
 
-@pytest.mark.parametrize("field,value", [("voxel_size", -1), ("trunc_voxels", "abc"), ("color", "yes"), ("block_size", 1)])
+@pytest.mark.parametrize("field,value", [("voxel_size", -1), ("trunc_voxels", "abc"), ("color", "yes"), ("block_size", 1),
+                                         ("carve_free_space", "yes")])
 def test_bad_config_names_the_field(field, value):
     cfg = OmegaConf.load(CONFIG)
     cfg[field] = value

@@ -11,8 +11,9 @@ from livepose.core.scheduler import OnlineSession
 from test_scheduler import _random_walk
 
 
-def _rgbd_parts():
-    return plugins.get_method("rgbd").build({"name": "rgbd", "voxel_size": 0.08, "trunc_voxels": 3, "max_depth": 3.0, "color": True, "block_size": 8, "weight": 1.0})
+def _rgbd_parts(carve: bool = False):
+    return plugins.get_method("rgbd").build({"name": "rgbd", "voxel_size": 0.08, "trunc_voxels": 3, "max_depth": 3.0, "color": True,
+                                             "block_size": 8, "weight": 1.0, "carve_free_space": carve})
 
 
 def _frame(i: int) -> Frame:
@@ -26,9 +27,9 @@ def _frame(i: int) -> Frame:
     return Frame(index=i, image=image, intrinsics=K, depth=depth)
 
 
-def _run(strategy: str, threshold: float):
+def _run(strategy: str, threshold: float, carve: bool = False):
     poses, updates = _random_walk(seed=5, n=30)
-    s = OnlineSession(_rgbd_parts(), strategy, {"bundle_size": 3, "update_threshold_m": threshold})
+    s = OnlineSession(_rgbd_parts(carve), strategy, {"bundle_size": 3, "update_threshold_m": threshold})
     for t, pose in enumerate(poses):
         s.add_frame(_frame(t), pose)
         s.update_poses(updates.get(t, {}))
@@ -45,12 +46,12 @@ def _assert_same(a, b):
         np.testing.assert_array_equal(x, y)
 
 
-@pytest.mark.parametrize("threshold", [1e-9, 0.45])
-def test_rgbd_deintegrate_equals_every_bundle_once(threshold):
-    de = _run("deintegrate", threshold)
+@pytest.mark.parametrize("threshold,carve", [(1e-9, False), (0.45, False), (1e-9, True)])
+def test_rgbd_deintegrate_equals_every_bundle_once(threshold, carve):
+    de = _run("deintegrate", threshold, carve)
     assert de.counts["update"] >= 3
     # reference: a fresh volume with every bundle once, at the poses the record holds
-    parts = _rgbd_parts()
+    parts = _rgbd_parts(carve)
     ref = parts.new_reconstruction()
     for r in de.bundles.values():
         integrated = r.integrated_poses()
@@ -60,8 +61,8 @@ def test_rgbd_deintegrate_equals_every_bundle_once(threshold):
     _assert_same(_voxels(de), ref.volume.voxels())
     if threshold < 1e-6:
         # every change applied: the same state from_scratch rebuilt at the current poses
-        _assert_same(_voxels(de), _voxels(_run("from_scratch", threshold)))
-    re = _run("reintegrate", threshold)
+        _assert_same(_voxels(de), _voxels(_run("from_scratch", threshold, carve)))
+    re = _run("reintegrate", threshold, carve)
     assert re.reconstruction.volume.voxels()[0].shape != _voxels(de)[0].shape or not np.array_equal(
         re.reconstruction.volume.voxels()[2], _voxels(de)[2]
     )

@@ -122,6 +122,77 @@ def test_integrate_then_deintegrate_one_frame_is_the_identity(frames):
         np.testing.assert_array_equal(before[key], after[key])
 
 
+# ----------------------------------------------------------------------------- free-space carving
+
+
+def test_carving_keeps_integrate_then_deintegrate_the_identity(frames):
+    vol = fuse(frames, [0, 1, 2], new_volume(carve_free_space=True))
+    before = vol.state_dict()
+    d, c, p = frames[5]
+    vol.integrate(d, K, p, weight=0.75, color=c)
+    assert vol.n_blocks > before["block_coords"].shape[0]
+    vol.deintegrate(d, K, p, weight=0.75, color=c)
+    after = vol.state_dict()
+    for key in ("block_coords", "tsdf_sum", "weight_sum", "color_sum"):
+        np.testing.assert_array_equal(before[key], after[key])
+    for i in (0, 1, 2):
+        vol.deintegrate(frames[i][0], K, frames[i][2], color=frames[i][1])
+    assert vol.n_blocks == 0
+
+
+def test_carving_deintegrating_a_subset_equals_fusing_the_rest(frames):
+    vol = fuse(frames, range(len(frames)), new_volume(carve_free_space=True))
+    for i in (6, 1, 3):
+        d, c, p = frames[i]
+        vol.deintegrate(d, K, p, color=c)
+    assert_same_volume(vol, fuse(frames, [0, 2, 4, 5, 7], new_volume(carve_free_space=True)))
+
+
+def test_carving_fills_free_space_and_keeps_the_band(frames):
+    d, c, p = frames[0]
+    plain = fuse(frames, [0])
+    carved = fuse(frames, [0], new_volume(carve_free_space=True))
+    ijk_p, tsdf_p, w_p = plain.voxels()
+    ijk_c, tsdf_c, w_c = carved.voxels()
+    assert carved.n_blocks > 1.3 * plain.n_blocks
+    # every voxel the band updated is updated alike with carving
+    seen = {tuple(v) for v in ijk_c.tolist()}
+    assert all(tuple(v) in seen for v in ijk_p.tolist())
+    # halfway between the camera and the sphere: free (+1) with carving, unobserved without
+    mid = p[:3, 3] + 0.5 * (SPHERE_C - SPHERE_R * (SPHERE_C - p[:3, 3]) / np.linalg.norm(SPHERE_C - p[:3, 3]) - p[:3, 3])
+    assert carved.is_observed(mid[None])[0] and not plain.is_observed(mid[None])[0]
+    near = np.argmin(np.linalg.norm(ijk_c * carved.voxel_size - mid, axis=1))
+    assert tsdf_c[near] == 1.0
+
+
+def test_carving_erases_a_surface_that_left():
+    """A box seen once, then seen through (gone) by later frames: carving erases it, the band alone keeps it."""
+    def wall(box: bool):
+        depth, _ = render(look_pose([0.0, 0.0, 0.0]))
+        depth = np.full_like(depth, WALL_Z)
+        if box:
+            depth[20:40, 30:50] = 1.2
+        return depth
+
+    pose = look_pose([0.0, 0.0, 0.0])
+    box_centre = np.array([[0.0, 0.0, 1.2]])
+    for carve, kept in ((False, True), (True, False)):
+        vol = new_volume(carve_free_space=carve, color=False)
+        vol.integrate(wall(True), K, pose)
+        for _ in range(3):
+            vol.integrate(wall(False), K, pose)
+        mesh = vol.extract_mesh()
+        near_box = np.abs(np.asarray(mesh.vertices)[:, 2] - 1.2) < 0.1
+        assert bool(near_box.any()) is kept, (carve, int(near_box.sum()))
+
+
+def test_carving_needs_a_finite_max_depth():
+    with pytest.raises(ValueError, match="carve_free_space"):
+        TSDFVolume(max_depth=float("inf"), carve_free_space=True)
+    with pytest.raises(ValueError, match="carve_free_space"):
+        TSDFVolume(carve_free_space="yes")
+
+
 def test_deintegrating_everything_frees_every_block(frames):
     vol = fuse(frames, range(4))
     assert vol.n_blocks > 0 and vol.voxels()[0].shape[0] > 0

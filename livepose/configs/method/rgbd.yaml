@@ -7,3 +7,4 @@ max_depth: 3.0        # metres; farther depth is ignored
 color: true           # average RGB per voxel (mesh vertex colours)
 block_size: 8         # voxels per block edge of the sparse volume
 weight: 1.0           # weight of each frame
+carve_free_space: false  # true: also fuse the free space in front of the surface (+1), as KinectFusion does; docs/evaluation.md

@@ -102,6 +102,57 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
 
 
 @njit(cache=True, nogil=True)
+def carved_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, max_depth, stride, step, n_max):
+    """Keys of the blocks that one depth map's rays pass through, from the camera to the
+    far end of the truncation band (free-space carving, as KinectFusion and Zeng's
+    tsdf-fusion update every voxel in front of the surface).
+
+    Every ``stride``-th pixel with valid depth d is sampled at z = d + trunc, then every
+    ``step`` metres towards the camera, and once just in front of it (z = 1e-4 m);
+    ``n_max`` >= the samples of the longest ray (d = max_depth). Returns (M,) int64,
+    -1 where nothing was hit (duplicates kept). Like :func:`touched_block_keys`, the
+    set depends on this frame alone, so de-integration stays exact.
+    """
+    H, W = depth.shape
+    rows = (H + stride - 1) // stride
+    cols = (W + stride - 1) // stride
+    out = np.full(rows * cols * n_max, -1, dtype=np.int64)
+    fx = K[0, 0]
+    fy = K[1, 1]
+    cx = K[0, 2]
+    cy = K[1, 2]
+    inv_vs = 1.0 / voxel_size
+    for r in range(rows):
+        v = r * stride
+        for c in range(cols):
+            u = c * stride
+            d = depth[v, u]
+            if not (d > 0.0) or d > max_depth:
+                continue
+            rx = (u - cx) / fx
+            ry = (v - cy) / fy
+            base = (r * cols + c) * n_max
+            far = d + trunc
+            for s in range(n_max):
+                z = far - step * s
+                last = z <= 1e-4
+                if last:
+                    z = 1e-4
+                xc = rx * z
+                yc = ry * z
+                key = 0
+                for a in range(3):
+                    w = cam_to_world[a, 0] * xc + cam_to_world[a, 1] * yc + cam_to_world[a, 2] * z + cam_to_world[a, 3]
+                    ijk = np.int64(np.floor(w * inv_vs + 0.5))
+                    b = ijk // block_size  # floor division, also for negatives
+                    key = (key << KEY_BITS) | (b + KEY_OFFSET)
+                out[base + s] = key
+                if last:
+                    break
+    return out
+
+
+@njit(cache=True, nogil=True)
 def update_blocks(
     stats,
     start,

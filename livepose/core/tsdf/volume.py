@@ -4,7 +4,10 @@ Layout: the scene is cut into cubes of ``block_size``^3 voxels ("blocks"); a Pyt
 dict maps a block's packed coordinate key to a slot in flat pools (one row per block):
 ``tsdf_sum``, ``weight_sum`` and optionally ``color_sum`` (RGB), all int32 sums.
 Only blocks that some frame's truncation band passed through are allocated, so memory
-follows the observed surface; a block whose weights all return to 0 is freed.
+follows the observed surface; a block whose weights all return to 0 is freed. With
+``carve_free_space`` a frame also updates every block its rays cross in front of the
+surface (the originals' fusion: voxels in front read +1), which erases stale surface
+that a frame now sees through, at the cost of allocating the observed free space.
 
 Voxel ``ijk`` (int64) has its centre at ``ijk * voxel_size`` in world coordinates.
 The fusion rule is the projective one of NeuralRecon/DeepVideoMVS (Andy Zeng's
@@ -144,6 +147,10 @@ class TSDFVolume:
         depth_scale: uint16 depth maps are divided by this to get metres (1000 = mm).
         block_size: voxels per block edge.
         color: also average an RGB colour per voxel (mesh vertex colours).
+        carve_free_space: also update the blocks between the camera and the truncation
+            band (free space, tsdf +1), as KinectFusion / NeuralRecon's and DeepVideoMVS's
+            fusion do over their dense volumes. A frame's blocks still depend on the frame
+            alone, so :meth:`deintegrate` stays exact.
 
     Weights are stored in units of 1/16: a weight is rounded to that grid, and the
     same weight must be given to :meth:`deintegrate` as to :meth:`integrate`. A voxel's
@@ -158,6 +165,7 @@ class TSDFVolume:
         depth_scale: float = 1.0,
         block_size: int = 8,
         color: bool = False,
+        carve_free_space: bool = False,
     ) -> None:
         if not (math.isfinite(voxel_size) and voxel_size > 0):
             raise ValueError(f"voxel_size: expected a positive number of metres, got {voxel_size!r}")
@@ -175,6 +183,11 @@ class TSDFVolume:
         self.depth_scale = float(depth_scale)
         self.block_size = int(block_size)
         self.color = bool(color)
+        if not isinstance(carve_free_space, (bool, np.bool_)):
+            raise ValueError(f"carve_free_space: expected true or false, got {carve_free_space!r}")
+        if carve_free_space and not math.isfinite(max_depth):
+            raise ValueError("carve_free_space: needs a finite max_depth (the rays are carved up to it)")
+        self.carve_free_space = bool(carve_free_space)
         self._clear(capacity=64)
 
     # ------------------------------------------------------------------ properties
@@ -285,7 +298,8 @@ class TSDFVolume:
         return d, k, p, wq, c
 
     def _touched_keys(self, depth: np.ndarray, k: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """Sorted unique keys of the blocks this frame's truncation band touches."""
+        """Sorted unique keys of the blocks this frame's truncation band touches (with
+        ``carve_free_space``: its rays from the camera to the far end of the band)."""
         block_m = self.block_size * self.voxel_size
         # sample pixels so that neighbours are < 1/4 block apart at max_depth
         pixel_m = max(self.max_depth, 1e-6) / max(k[0, 0], k[1, 1])
@@ -294,6 +308,13 @@ class TSDFVolume:
         keys = K_.touched_block_keys(
             depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, n_samples
         )
+        if self.carve_free_space:  # the band's blocks too, so carving never loses surface
+            step = block_m / 2
+            n_max = int(math.ceil((self.max_depth + self.trunc) / step)) + 2
+            rays = K_.carved_block_keys(
+                depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, step, n_max
+            )
+            keys = np.concatenate([keys, rays])
         keys = keys[keys >= 0]
         return np.unique(keys)
 
@@ -540,6 +561,7 @@ class TSDFVolume:
             "depth_scale": self.depth_scale,
             "block_size": self.block_size,
             "color": self.color,
+            "carve_free_space": self.carve_free_space,
         }
 
     def copy(self) -> "TSDFVolume":
@@ -643,5 +665,6 @@ class TSDFVolume:
     def __repr__(self) -> str:
         return (
             f"TSDFVolume(voxel_size={self.voxel_size}, trunc_voxels={self.trunc_voxels}, max_depth={self.max_depth}, "
-            f"block_size={self.block_size}, color={self.color}, n_blocks={self.n_blocks})"
+            f"block_size={self.block_size}, color={self.color}, carve_free_space={self.carve_free_space}, "
+            f"n_blocks={self.n_blocks})"
         )

@@ -299,6 +299,9 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     if not isinstance(recompute, bool):
         raise ConfigError(f"method.recompute_depth_on_update: expected true or false, got {recompute!r}")
     color = bool(get(cfg, "color", True))
+    carve = get(cfg, "carve_free_space", False)
+    if not isinstance(carve, bool):
+        raise ConfigError(f"method.carve_free_space: expected true or false, got {carve!r}")
     voxel_size = _positive(cfg, "voxel_size", 0.04)
     trunc_voxels = _positive(cfg, "trunc_voxels", 3.0)
     max_depth = _positive(cfg, "max_depth", 3.0)
@@ -317,7 +320,8 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
 
     def new_reconstruction() -> DVMVSReconstruction:
         return DVMVSReconstruction(
-            TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth, color=color), store
+            TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth, color=color,
+                       carve_free_space=carve), store
         )
 
     return MethodParts(
@@ -327,6 +331,6 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
         info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
               "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
               "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth,
-              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views},
+              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views, "carve_free_space": carve},
         stats=store.stats,
     )

@@ -96,15 +96,18 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     color = get(cfg, "color", True)
     if not isinstance(color, bool):
         raise ConfigError(f"method.color: expected true or false, got {color!r}")
+    carve = get(cfg, "carve_free_space", False)
+    if not isinstance(carve, bool):
+        raise ConfigError(f"method.carve_free_space: expected true or false, got {carve!r}")
 
     def new_reconstruction() -> RGBDReconstruction:
         return RGBDReconstruction(TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
-                                             block_size=block_size, color=color))
+                                             block_size=block_size, color=color, carve_free_space=carve))
 
     return MethodParts(
         new_reconstruction=new_reconstruction,
         integrator=RGBDIntegrator(weight=weight, color=color),
         deintegrator=RGBDDeintegrator(weight=weight, color=color),
         info={"integration": "linear (TSDF)", "voxel_size": voxel_size, "trunc_voxels": trunc_voxels,
-              "max_depth": max_depth, "color": color},
+              "max_depth": max_depth, "color": color, "carve_free_space": carve},
     )
