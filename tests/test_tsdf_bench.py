@@ -34,3 +34,17 @@ def test_bench_tsdf_prints_a_table_then_one_json_line(hololens_dir, capsys):
     for key in KEYS - {"voxel_size", "frames"}:
         assert result[key] > 0, key
     assert result["integrate_ratio"] == pytest.approx(result["ours_integrate_ms"] / result["open3d_integrate_ms"], rel=0.02)
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_bench_tsdf_with_carving_allocates_the_free_space_too(hololens_dir, capsys):
+    blocks = {}
+    for carve in (False, True):
+        args = ["tsdf", f"dataset.root={hololens_dir}", "tsdf.voxel_size=0.08", "max_frames=3", "repeats=1",
+                f"tsdf.carve_free_space={str(carve).lower()}"]
+        assert bench.main(args) == 0
+        result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert result["carve_free_space"] is carve
+        blocks[carve] = result["ours_blocks"]
+    assert blocks[True] > blocks[False] > 0

@@ -10,6 +10,7 @@ tsdf:
   max_depth: 3.0
   block_size: 8
   color: true                   # both engines fuse RGB as well
+  carve_free_space: false       # true: ours also fuses the free space in front of the surface (Open3D cannot)
 
 max_frames: null                # null = every frame of the sequence
 repeats: 3                      # interleaved passes; each frame counts with its fastest time

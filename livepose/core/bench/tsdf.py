@@ -13,6 +13,11 @@ fastest over the passes (Open3D integrates twice per pass, so it gets twice the
 samples), and the figure is the mean over frames. On a shared machine this drops the
 transient load spikes that otherwise swing a run by a factor of two.
 
+``tsdf.carve_free_space=true`` benchmarks our engine with free-space carving (every
+block a frame's rays cross in front of the surface is updated too); Open3D's
+``VoxelBlockGrid`` only allocates the truncation band, so the ratio then prices the
+carving, and the block and memory rows show what it allocates.
+
 Open3D's legacy ``ScalableTSDFVolume`` is not used: in open3d 0.20 it returns empty
 meshes on this data.
 """
@@ -54,10 +59,10 @@ def _load_frames(cfg: Any) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.
 class _Ours:
     """Our engine, stepped frame by frame."""
 
-    def __init__(self, p: dict) -> None:
+    def __init__(self, p: dict, carve: bool = False) -> None:
         from livepose.core.tsdf import TSDFVolume
 
-        self.make = lambda: TSDFVolume(**p)
+        self.make = lambda: TSDFVolume(**p, carve_free_space=carve)
         self.vol = self.make()
 
     def warm_up(self, frame) -> None:
@@ -209,8 +214,11 @@ def main(argv: Sequence[str]) -> int:
         "color": bool(cfg.tsdf.color),
     }
     repeats = int(cfg.get("repeats", 1) or 1)
+    carve = cfg.tsdf.get("carve_free_space", False)
+    if not isinstance(carve, bool):
+        raise ConfigError(f"bench tsdf: tsdf.carve_free_space: expected true or false, got {carve!r}")
     frames = _load_frames(cfg)
-    ours = _Ours(p)
+    ours = _Ours(p, carve)
     ours.warm_up(frames[0])
     probe = ours.make()  # untimed: our block count sizes Open3D's hash map (it grows, but rehashing would be timed)
     for f in frames:
@@ -226,7 +234,7 @@ def main(argv: Sequence[str]) -> int:
     h, w = frames[0][0].shape
     print(f"TSDF benchmark: {len(frames)} frames {w}x{h}, voxel {p['voxel_size'] * 100:g} cm, "
           f"trunc {p['trunc_voxels']:g} voxels, blocks of {p['block_size']}^3, max depth {p['max_depth']:g} m, "
-          f"colour {'on' if p['color'] else 'off'}; {os.cpu_count()} CPUs ({platform.machine()}); "
+          f"colour {'on' if p['color'] else 'off'}, carving {'on (ours only)' if carve else 'off'}; {os.cpu_count()} CPUs ({platform.machine()}); "
           f"{repeats} interleaved passes, per frame the fastest")
     print(f"{'':<30}{'livepose':>12}{'Open3D':>12}{'ratio':>8}")
     print(f"{'integrate (ms/frame)':<30}{o_int:>12.2f}{t_int:>12.2f}{o_int / t_int:>8.2f}")
@@ -242,6 +250,7 @@ def main(argv: Sequence[str]) -> int:
           "de-integration has no Open3D counterpart)")
     result = {
         "voxel_size": p["voxel_size"],
+        "carve_free_space": carve,
         "frames": len(frames),
         "ours_integrate_ms": round(o_int, 3),
         "ours_deintegrate_ms": round(o_deint, 3),
@@ -250,6 +259,9 @@ def main(argv: Sequence[str]) -> int:
         "open3d_mesh_ms": round(t_mesh, 1),
         "integrate_ratio": round(o_int / t_int, 3),
         "deintegrate_ratio": round(o_deint / t_int, 3),
+        "ours_blocks": int(r0["ours_blocks"]),
+        "open3d_blocks": int(r0["open3d_blocks"]),
+        "ours_memory_mb": round(float(r0["ours_memory_mb"]), 1),
     }
     print(json.dumps(result))
     return 0
