@@ -380,6 +380,57 @@ def test_recompute_depth_on_update_and_state_roundtrip(tmp_path):
         parts.deintegrator.deintegrate(rec, _bundle(5, [7], [translation(1.0)]))
 
 
+def test_lost_tracking_between_keyframes_resets_the_buffer_and_lstm(tmp_path):
+    """Lost frames never reach the method; the scheduler's count of them does, and the reset fires."""
+    from livepose.core.scheduler import OnlineSession
+
+    k = small_k(48, 64)
+
+    def frame(i):
+        img, _ = plane_view(translation(0.12 * i), k, (48, 64), plane_z=1.5)
+        return Frame(index=i, image=img, intrinsics=k)
+
+    resets = {}
+    for n_lost in (3, 4):  # lost_limit 3: a run of 3 is tolerated, 4 counts as lost tracking
+        parts = _parts(tmp_path, lost_limit=3)
+        session = OnlineSession(parts, "deintegrate", {"bundle_size": 2, "update_threshold_m": 10.0})
+        lost = set(range(4, 4 + n_lost))
+        for t in range(4 + n_lost + 4):
+            session.add_frame(frame(t), None if t in lost else translation(0.12 * t))
+            session.step()
+        store = session.reconstruction.store
+        first_after = 4 + n_lost
+        resets[n_lost] = parts.stats()["tracking_lost_resets"]
+        decision = store.depths[first_after].decision
+        if n_lost == 4:
+            assert decision == KeyframeDecision.FIRST and store.depths[first_after].depth is None
+            assert all(m >= first_after for m in store.depths[first_after + 1].measurement_indices)
+        else:
+            assert decision == KeyframeDecision.NEW and store.depths[first_after].depth is not None
+    assert resets == {3: 0, 4: 1}
+
+
+@pytest.mark.parametrize("measurement_poses", ["arrival", "latest"])
+def test_measurement_poses_of_a_new_keyframe_after_an_update(tmp_path, measurement_poses):
+    """arrival: a buffered keyframe measures with the pose it came with, whatever the strategy did since;
+    latest: with the pose of its last re-integration."""
+    poses = [translation(0.12 * i) for i in range(3)]
+    moved = [translation(0.12 * i, y=0.05 * i) for i in range(3)]
+    depths = []
+    for update in (False, True):
+        parts = _parts(tmp_path, measurement_poses=measurement_poses)
+        rec = parts.new_reconstruction()
+        parts.integrator.integrate(rec, _bundle(0, [0, 1, 2], poses))
+        if update:
+            parts.deintegrator.deintegrate(rec, _bundle(0, [0, 1, 2], poses))
+            parts.integrator.integrate(rec, _bundle(0, [0, 1, 2], moved))
+        parts.integrator.integrate(rec, _bundle(1, [3], [translation(0.36)]))
+        depths.append(rec.store.depths[3].depth)
+    assert np.array_equal(depths[0], depths[1]) is (measurement_poses == "arrival")
+    with pytest.raises(ConfigError, match="measurement_poses"):
+        _parts(tmp_path, measurement_poses="newest")
+
+
 def test_build_rejects_bad_config(tmp_path):
     with pytest.raises(ConfigError, match="n_measurement_frames"):
         _parts(tmp_path, n_measurement_frames=0)

@@ -90,3 +90,40 @@ def test_a_plugin_adds_a_strategy():
     removed = {b for op, b, _ in s.reconstruction.calls if op == "-"}
     assert removed and all(b % 2 == 0 for b in removed)
     assert s.counts["update"] > len(removed)  # odd bundles' updates were issued but left alone
+
+
+def test_new_bundles_carry_the_lost_runs_before_their_views_across_a_resume(tmp_path):
+    """Lost frames never become keyframes; the longest run of them before a keyframe reaches the method."""
+    parts = count_parts()
+    seen: dict[int, dict] = {}
+    integrate = parts.integrator.integrate
+
+    def recording(rec, bundle):
+        seen.setdefault(bundle.bundle_id, dict(bundle.meta))
+        integrate(rec, bundle)
+
+    parts.integrator.integrate = recording
+
+    def pose(x: float) -> np.ndarray:
+        p = np.eye(4)
+        p[0, 3] = x
+        return p
+
+    # frames 0-3 valid, 4-8 lost (5), 9 valid, 10-11 lost (2), 12 valid, then valid
+    stream = [pose(0.2 * t) if t not in (4, 5, 6, 7, 8, 10, 11) else None for t in range(16)]
+    filt = {"bundle_size": 2, "update_threshold_m": 10.0}
+    session = OnlineSession(parts, "deintegrate", filt)
+    for t in range(8):
+        session.add_frame(make_frame(t), stream[t])
+        session.step()
+    session.save(tmp_path / "s.ckpt")
+    resumed_parts = count_parts()
+    resumed_parts.integrator.integrate = lambda rec, b: (seen.setdefault(b.bundle_id, dict(b.meta)), None)[1]
+    resumed = OnlineSession(resumed_parts, "deintegrate", filt).load(tmp_path / "s.ckpt")
+    for t in range(8, 16):
+        resumed.add_frame(make_frame(t), stream[t])
+        resumed.step()
+    by_view = {}
+    for meta in seen.values():
+        by_view.update(meta.get("lost_frames_before", {}))
+    assert by_view == {9: 5, 12: 2}

@@ -114,6 +114,11 @@ class Bundle:
         frames: the views, in capture order.
         poses: (N, 4, 4) camera-to-world matrices (metres, OpenCV axes), one per frame;
             for a de-integration bundle these are the stale poses it was integrated with.
+        meta: extra facts from the scheduler. A new bundle whose views followed lost
+            tracking has ``lost_frames_before``: {view index: the longest run of
+            consecutive frames with a lost pose between the previous keyframe and that
+            view}, so a method that reacts to lost tracking (DeepVideoMVS resets its
+            keyframe buffer and LSTM state) sees what a frame-by-frame replay would.
     """
 
     bundle_id: int

@@ -13,6 +13,8 @@ optimal_r: 0.0
 lost_limit: 30                  # invalid poses in a row that count as lost tracking (buffer + LSTM reset)
 depth_filter_rel: 0.0           # > 0: drop pixels no recent depth agrees with within this relative error (our addition; 0 = off)
 depth_filter_views: 2           # how many previous predicted depths the filter compares with
+measurement_poses: arrival      # arrival: a buffered keyframe measures with the pose it came with (the original; every
+                                # strategy alike) | latest: with the latest pose the method got (no_updates: never new)
 recompute_depth_on_update: false  # true: re-run the network with the new poses before re-integration
 voxel_size: 0.04                # TSDF, metres
 trunc_voxels: 3

@@ -138,6 +138,12 @@ class OnlineSession:
         self._keyframes: list[int] = []
         self._keyframe_pose_at_selection: Optional[np.ndarray] = None
         self._unbundled: list[int] = []
+        #: lost tracking as the method would have seen it frame by frame: the current run of
+        #: frames with a lost pose, the longest run since the last keyframe, and per keyframe
+        #: the longest run before it (only runs > 0; new bundles carry them in meta)
+        self._lost_run = 0
+        self._longest_lost_run = 0
+        self._lost_before: dict[int, int] = {}
         self._bundles: dict[int, BundleRecord] = {}
         self._timer = _Timer()
         self.counts = {"new": 0, "update": 0, "skipped": 0}
@@ -255,7 +261,10 @@ class OnlineSession:
         """
         pose = self._valid_pose(frame.index)
         if pose is None:
+            self._lost_run += 1
+            self._longest_lost_run = max(self._longest_lost_run, self._lost_run)
             return
+        self._lost_run = 0
         if self._keyframes:
             ref = self._valid_pose(self._keyframes[-1])
             if ref is None:
@@ -265,13 +274,16 @@ class OnlineSession:
             if not (moved or turned):
                 return
         self._keyframes.append(int(frame.index))
+        if self._longest_lost_run:
+            self._lost_before[int(frame.index)] = self._longest_lost_run
+        self._longest_lost_run = 0
         self._keyframe_pose_at_selection = pose.copy()
         self._frames[int(frame.index)] = frame.load() if isinstance(frame, LazyFrame) else frame
         self._unbundled.append(int(frame.index))
 
-    def _bundle(self, bundle_id: int, poses: Mapping[int, np.ndarray]) -> Bundle:
+    def _bundle(self, bundle_id: int, poses: Mapping[int, np.ndarray], meta: Optional[dict] = None) -> Bundle:
         views = sorted(poses)
-        return Bundle(bundle_id, [self._frames[v] for v in views], stack_poses([poses[v] for v in views]))
+        return Bundle(bundle_id, [self._frames[v] for v in views], stack_poses([poses[v] for v in views]), meta or {})
 
     def _current_views(self, record: BundleRecord) -> dict[int, np.ndarray]:
         out = {}
@@ -288,7 +300,9 @@ class OnlineSession:
         current = self._current_views(record)
         record.reference = {v: p.copy() for v, p in current.items()}
         start = self._timer.seconds
-        self.strategy.integrate_new(_Context(self), self._bundle(bundle_id, current))
+        lost_before = {v: self._lost_before[v] for v in views if v in self._lost_before}
+        bundle = self._bundle(bundle_id, current, {"lost_frames_before": lost_before} if lost_before else None)
+        self.strategy.integrate_new(_Context(self), bundle)
         latency = self._timer.seconds - start
         meta = {"lost": [v for v in views if v not in current]} if len(current) < len(views) else {}
         return Event(self.t, "new", bundle_id, list(views), 0.0, 1000.0 * latency, meta)
@@ -445,6 +459,9 @@ class OnlineSession:
             "keyframes": list(self._keyframes),
             "keyframe_pose_at_selection": self._keyframe_pose_at_selection,
             "unbundled": list(self._unbundled),
+            "lost_run": self._lost_run,
+            "longest_lost_run": self._longest_lost_run,
+            "lost_before": dict(self._lost_before),
             "bundles": [
                 {
                     "bundle_id": r.bundle_id,
@@ -577,6 +594,10 @@ def _restore(state: Mapping[str, Any]) -> dict[str, Any]:
         "_keyframes": [int(k) for k in state["keyframes"]],
         "_keyframe_pose_at_selection": None if selection is None else pose(selection),
         "_unbundled": [int(k) for k in state["unbundled"]],
+        # absent in checkpoints saved before lost runs were tracked
+        "_lost_run": int(state.get("lost_run", 0)),
+        "_longest_lost_run": int(state.get("longest_lost_run", 0)),
+        "_lost_before": {int(k): int(v) for k, v in dict(state.get("lost_before") or {}).items()},
         "_bundles": bundles,
         "counts": {str(k): int(v) for k, v in dict(state["counts"]).items()},
         "_method_seconds": float(state["method_seconds"]),

@@ -43,7 +43,12 @@ from .model import FusionNet, FusionNetWidths
 from .predictor import DepthPredictor, prepare_image
 from .weights import DEFAULT_WEIGHTS, load_checkpoint, load_official_weights
 
-__all__ = ["StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
+#: which pose a buffered keyframe serves with as a measurement frame: the one it entered the
+#: buffer with (the original; the same for every strategy) or the latest one the method
+#: was given for it (depends on the strategy: no_updates never gives a new one)
+MEASUREMENT_POSES = ("arrival", "latest")
+
+__all__ = ["MEASUREMENT_POSES", "StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
 
 
 @dataclass
@@ -67,8 +72,11 @@ class DepthStore:
     """Per-keyframe depths (by frame index), the online predictor, and the latest poses."""
 
     def __init__(self, predictor: DepthPredictor, recompute_on_update: bool, keep_images: bool,
-                 filter_rel: float = 0.0, filter_views: int = 2) -> None:
+                 filter_rel: float = 0.0, filter_views: int = 2, measurement_poses: str = "arrival") -> None:
+        if measurement_poses not in MEASUREMENT_POSES:
+            raise ConfigError(f"method.measurement_poses: expected one of {list(MEASUREMENT_POSES)}, got {measurement_poses!r}")
         self.predictor = predictor
+        self.measurement_poses = measurement_poses
         self.recompute_on_update = recompute_on_update
         self.keep_images = keep_images
         self.filter_rel = float(filter_rel)
@@ -85,6 +93,7 @@ class DepthStore:
         """Depth work of the run, for metrics.json's ``method_stats``."""
         ff = self.filtered_fraction
         return {"depth_predictions": self.predictions, "depth_predict_s": round(self.predict_seconds, 3),
+                "tracking_lost_resets": self.predictor.tracking_lost_resets,
                 "depth_filtered_fraction_mean": float(np.mean(ff)) if ff else None,
                 "depth_filtered_maps": len(ff)}
 
@@ -94,12 +103,18 @@ class DepthStore:
         total += sum(im.nbytes + k.nbytes for im, k in self.source_frames.values())
         return int(total + self.predictor.memory_bytes())
 
-    def depth_for(self, frame, pose: np.ndarray) -> StoredDepth:
-        """The stored depth of ``frame``; predicted now when the frame is new, or recomputed on update."""
+    def depth_for(self, frame, pose: np.ndarray, lost_before: int = 0) -> StoredDepth:
+        """The stored depth of ``frame``; predicted now when the frame is new, or recomputed on update.
+
+        ``lost_before``: frames with a lost pose in a row just before this (new) frame,
+        offered to the keyframe buffer first so that its tracking-lost reset fires.
+        """
         index = int(frame.index)
         stored = self.depths.get(index)
         if stored is None:
             t0 = time.perf_counter()
+            if lost_before:
+                self.predictor.offer_lost(lost_before)
             decision, pred = self.predictor.process(index, frame.image, frame.intrinsics, pose)
             self.predict_seconds += time.perf_counter() - t0
             if pred is not None:
@@ -113,7 +128,8 @@ class DepthStore:
                 self.source_frames[index] = (np.array(frame.image), np.asarray(frame.intrinsics, dtype=np.float64))
             self.depths[index] = stored
             return self._remember(index, pose, stored)
-        self.predictor.update_pose(index, pose)
+        if self.measurement_poses == "latest":
+            self.predictor.update_pose(index, pose)
         if self.recompute_on_update and stored.depth is not None and stored.measurement_indices:
             meas = []
             for m in stored.measurement_indices:
@@ -220,8 +236,9 @@ class DVMVSIntegrator(Integrator):
 
     def integrate(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
         rec: DVMVSReconstruction = reconstruction  # type: ignore[assignment]
+        lost = dict(bundle.meta.get("lost_frames_before") or {})
         for frame, pose in zip(bundle.frames, bundle.poses):
-            stored = rec.store.depth_for(frame, pose)
+            stored = rec.store.depth_for(frame, pose, lost_before=int(lost.get(int(frame.index), 0)))
             if stored.depth is not None:
                 rec.volume.integrate(stored.depth, stored.intrinsics, pose, weight=self.weight,
                                      color=stored.image if self.color else None)
@@ -315,8 +332,9 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     if not 0.0 <= filter_rel < 1.0 or filter_views < 1:
         raise ConfigError(f"method.depth_filter_rel must be in [0, 1) and method.depth_filter_views >= 1, "
                           f"got {filter_rel} and {filter_views}")
+    measurement_poses = get(cfg, "measurement_poses", "arrival")
     store = DepthStore(DepthPredictor(net, size, n_meas, buffer), recompute_on_update=recompute, keep_images=recompute,
-                       filter_rel=filter_rel, filter_views=filter_views)
+                       filter_rel=filter_rel, filter_views=filter_views, measurement_poses=measurement_poses)
 
     def new_reconstruction() -> DVMVSReconstruction:
         return DVMVSReconstruction(
@@ -331,6 +349,7 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
         info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
               "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
               "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth,
-              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views, "carve_free_space": carve},
+              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views, "carve_free_space": carve,
+              "measurement_poses": measurement_poses},
         stats=store.stats,
     )

@@ -82,6 +82,7 @@ class DepthPredictor:
         self.n_measurement_frames = int(n_measurement_frames)
         self.buffer: KeyframeBuffer[BufferedKeyframe] = KeyframeBuffer(**(buffer or {}))
         self.with_baseline = with_baseline
+        self.tracking_lost_resets = 0
         self.reset()
 
     def reset(self) -> None:
@@ -108,6 +109,22 @@ class DepthPredictor:
     def features_half(self, image: np.ndarray) -> torch.Tensor:
         return self.net.features(self.net.normalise_image(torch.from_numpy(np.array(image))[None]))[0]
 
+    def offer_lost(self, n_frames: int) -> bool:
+        """Offer ``n_frames`` frames with a lost pose, as the original's loop would one by one.
+
+        Why: livepose hands the method keyframes only, and a lost frame never becomes one;
+        the scheduler counts the lost frames before each keyframe instead
+        (``Bundle.meta["lost_frames_before"]``). Returns whether tracking counted as
+        lost (buffer cleared, recurrent state reset).
+        """
+        lost = False
+        for _ in range(int(n_frames)):
+            if self.buffer.try_new_keyframe(np.full((4, 4), np.nan), None) == KeyframeDecision.TRACKING_LOST:  # type: ignore[arg-type]
+                self.reset()
+                self.tracking_lost_resets += 1
+                lost = True
+        return lost
+
     @torch.no_grad()
     def process(self, index: int, image: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray) -> tuple[KeyframeDecision, Optional[Prediction]]:
         """Offer one frame (any size; resized here). Returns the decision and, for NEW, the prediction."""
@@ -116,6 +133,7 @@ class DepthPredictor:
             decision = self.buffer.try_new_keyframe(pose, None)  # type: ignore[arg-type]
             if decision == KeyframeDecision.TRACKING_LOST:
                 self.reset()
+                self.tracking_lost_resets += 1
             return decision, None
         small, k = prepare_image(image, intrinsics, self.size)
         norm = self.net.normalise_image(torch.from_numpy(np.array(small))[None])
