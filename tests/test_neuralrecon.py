@@ -169,6 +169,33 @@ def test_fragment_pass_replaces_state_inside_the_volume_only():
     assert bool(((rel >= 0) & (rel < 16)).all())
 
 
+@pytest.mark.parametrize("empty_fragment", ["keep", "clear"])
+def test_a_fragment_where_nothing_survives_keeps_the_tsdf_like_the_original(empty_fragment):
+    """The original returns before fuse_to_global when an occupancy test leaves nothing; "clear" wipes the FBV."""
+    model = _dense_model(0)
+    images, ks = model.prepare_views(_images(4), [K64] * 4)
+    state = model.new_state()
+    with torch.no_grad():
+        model.process_fragment(state, images, ks, _poses(4))
+        coords, values = state.tsdf_coords.clone(), state.tsdf_values.clone()
+        assert coords.shape[0] == 16 ** 3
+        for head in model.neucon_net.occ_preds:
+            head.bias.fill_(-50.0)  # nothing survives the coarsest level
+        res = model.process_fragment(state, images, ks, _poses(4), empty_fragment=empty_fragment)
+        assert res.empty and len(res.levels) == 1
+        if empty_fragment == "keep":
+            assert torch.equal(state.tsdf_coords, coords) and torch.equal(state.tsdf_values, values)
+        else:
+            assert state.tsdf_coords.shape[0] == 0
+        # a G- pass that leaves nothing always clears: the removed bundle's surface goes
+        model.process_fragment(state, images, ks, _poses(4), mode="deintegrate", empty_fragment=empty_fragment)
+        assert state.tsdf_coords.shape[0] == 0
+    with pytest.raises(ValueError, match="empty_fragment"):
+        model.process_fragment(state, images, ks, _poses(4), empty_fragment="wipe")
+    with pytest.raises(ConfigError, match="method.empty_fragment"):
+        build({"name": "neuralrecon", "untrained": True, "model": SMALL, "empty_fragment": "wipe"})
+
+
 def test_deintegration_runs_g_minus_and_shares_the_scene_state():
     torch.manual_seed(1)
     model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
@@ -280,7 +307,8 @@ def test_exact_site_removal_leaves_the_sites_of_the_remaining_bundles():
     parts.deintegrator.deintegrate(scene, b)
     # the site set is exactly A's, at every level; G- rewrote the shared sites' features
     assert _site_sets(scene.state) == _site_sets(only_a.state)
-    assert parts.stats() == {"sites_deleted_per_level": [len(ab) - len(x) for ab, x in zip(sites_ab, _site_sets(only_a.state))]}
+    assert parts.stats() == {"sites_deleted_per_level": [len(ab) - len(x) for ab, x in zip(sites_ab, _site_sets(only_a.state))],
+                             "empty_fragments_integrate": 0, "empty_fragments_deintegrate": 0}
     assert set(map(tuple, scene.state.tsdf_coords.tolist())) == set(map(tuple, only_a.state.tsdf_coords.tolist()))
     assert [int(c.max()) for c in scene.state.site_counts] == [1, 1, 1]
     assert list(scene.state.bundle_sites) == [0]

@@ -8,6 +8,8 @@ threads: null         # torch threads at inference; null = leave as is
 exact_site_removal: false  # true: record the sites each bundle's pass produced; a de-integration then deletes the
                            # sites no remaining bundle produced (exact) and G- rewrites the shared ones; false: G- alone
                            # (the paper). Measured in docs/neuralrecon.md; training episodes follow the same setting.
+empty_fragment: keep  # a G+ pass where no voxel survives an occupancy test: keep the TSDF map as it was (the
+                      # original) | clear: wipe it inside the fragment volume (livepose before; docs/neuralrecon.md)
 model:               # inference overrides of the network config stored with the weights (null = as trained);
                      # other NeuralReconConfig fields can be added with +method.model.<field>=...
   z_placement: null  # floor (z up, floor at z = 0: ScanNet, synthetic) | centre (unknown gravity, e.g. hololens)

@@ -16,7 +16,7 @@ import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
-from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
+from livepose.plugins.neuralrecon.model import EMPTY_FRAGMENT, NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
 
 __all__ = ["NeuralReconScene", "NeuralReconIntegrator", "NeuralReconDeintegrator", "build", "load_model",
            "DEFAULT_WEIGHTS"]
@@ -74,10 +74,12 @@ def _check_scene(reconstruction: Reconstruction) -> NeuralReconScene:
 class _FragmentRunner:
     mode = "integrate"
 
-    def __init__(self, model: NeuralRecon, exact_site_removal: bool = False) -> None:
+    def __init__(self, model: NeuralRecon, exact_site_removal: bool = False, empty_fragment: str = "keep") -> None:
         self.model = model
         self.exact_site_removal = exact_site_removal
+        self.empty_fragment = empty_fragment
         self.deleted_sites: list[int] = []  # per level, summed over the run's de-integrations
+        self.empty_fragments = 0  # passes in which no voxel survived an occupancy test
 
     def _run(self, reconstruction: Reconstruction, bundle: Bundle) -> None:
         scene = _check_scene(reconstruction)
@@ -87,7 +89,9 @@ class _FragmentRunner:
         self.model.eval()
         with torch.no_grad():
             result = self.model.process_fragment(scene.state, images, ks, bundle.poses, mode=self.mode,
-                                                 key=bundle.bundle_id if self.exact_site_removal else None)
+                                                 key=bundle.bundle_id if self.exact_site_removal else None,
+                                                 empty_fragment=self.empty_fragment)
+        self.empty_fragments += int(result.empty)
         for i, n in enumerate(result.deleted_sites):
             if i == len(self.deleted_sites):
                 self.deleted_sites.append(0)
@@ -156,13 +160,19 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     exact = node.get("exact_site_removal", False)
     if not isinstance(exact, bool):
         raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
+    empty = node.get("empty_fragment", "keep")
+    if empty not in EMPTY_FRAGMENT:
+        raise ConfigError(f"method.empty_fragment: expected one of {list(EMPTY_FRAGMENT)}, got {empty!r}")
     model = load_model(weights, model_over)
     deintegrator = NeuralReconDeintegrator(model, exact)
+    integrator = NeuralReconIntegrator(model, exact, empty)
     return MethodParts(
         new_reconstruction=lambda: NeuralReconScene(model),
-        integrator=NeuralReconIntegrator(model, exact),
+        integrator=integrator,
         deintegrator=deintegrator,
-        stats=lambda: {"sites_deleted_per_level": list(deintegrator.deleted_sites)},
+        stats=lambda: {"sites_deleted_per_level": list(deintegrator.deleted_sites),
+                       "empty_fragments_integrate": integrator.empty_fragments,
+                       "empty_fragments_deintegrate": deintegrator.empty_fragments},
         info={"integration": "non-linear (features)", "weights": str(weights) if weights else "untrained",
-              "model": model.cfg.to_dict(), "exact_site_removal": exact},
+              "model": model.cfg.to_dict(), "exact_site_removal": exact, "empty_fragment": empty},
     )

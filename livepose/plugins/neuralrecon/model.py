@@ -10,7 +10,11 @@ One call of :meth:`NeuralRecon.process_fragment` handles one bundle (fragment):
    and the new sites; the GRU's output replaces the global state inside the FBV and
    feeds the TSDF and occupancy heads; voxels with occupancy logit > threshold are
    refined at the next level;
-4. the finest level's TSDF replaces the global TSDF map inside the FBV.
+4. the finest level's TSDF replaces the global TSDF map inside the FBV. When no voxel
+   survives a level's occupancy test, the original returns before fusing, so the global
+   TSDF stays as it was (``empty_fragment="keep"``, our default for G+); ``"clear"``
+   substitutes the empty result (the FBV's surface is wiped). A G- pass always clears:
+   an empty result is what removing the bundle's surface should leave.
 
 ``mode="integrate"`` uses G+ (``gru_fusion.fusion_nets``); ``mode="deintegrate"`` runs the
 same pipeline on the *stale* bundle (its old poses) with G- (``gru_fusion.defusion_nets``),
@@ -163,6 +167,11 @@ class FragmentResult:
     levels: list = field(default_factory=list)  # per level dict(coords, tsdf, occ, loss parts)
     loss: Optional[torch.Tensor] = None
     deleted_sites: list = field(default_factory=list)  # per level, sites a keyed de-integration deleted
+    empty: bool = False  # no voxel survived some level's occupancy test
+
+
+#: what an integrate pass with nothing left after an occupancy test does to the TSDF map
+EMPTY_FRAGMENT = ("keep", "clear")
 
 
 def log_transform(x: torch.Tensor) -> torch.Tensor:
@@ -272,7 +281,7 @@ class NeuralRecon(nn.Module):
 
     def process_fragment(self, state: SceneState, images: torch.Tensor, intrinsics: np.ndarray, poses: np.ndarray,
                          mode: str = "integrate", gt: Optional[GTFunction] = None,
-                         key: Optional[Hashable] = None) -> FragmentResult:
+                         key: Optional[Hashable] = None, empty_fragment: str = "keep") -> FragmentResult:
         """Integrate (G+) or de-integrate (G-) one bundle into ``state`` in place.
 
         Args:
@@ -294,9 +303,15 @@ class NeuralRecon(nn.Module):
                 without the stale bundle it would not exist. G- still rewrites every
                 site the stale bundle shares with others. No key: no record, and no
                 deletion.
+            empty_fragment: an ``integrate`` pass in which no voxel survives a level's
+                occupancy test leaves the global TSDF map unchanged (``"keep"``, the
+                original) or wipes it inside the FBV (``"clear"``). The hidden states of
+                the levels that ran are updated either way, as in the original.
         """
         if mode not in ("integrate", "deintegrate"):
             raise ValueError(f"mode must be 'integrate' or 'deintegrate', got {mode!r}")
+        if empty_fragment not in EMPTY_FRAGMENT:
+            raise ValueError(f"empty_fragment must be one of {EMPTY_FRAGMENT}, got {empty_fragment!r}")
         cfg = self.cfg
         net = self.neucon_net
         grus = net.gru_fusion.fusion_nets if mode == "integrate" else net.gru_fusion.defusion_nets
@@ -375,6 +390,7 @@ class NeuralRecon(nn.Module):
                 drop = idx[torch.randperm(idx.numel())[: idx.numel() - cfg.train_num_sample[i]]]
                 keep[drop] = False
             if not bool(keep.any()):
+                result.empty = True
                 break
             if i == N_LEVELS - 1:
                 final_coords = sites[keep]
@@ -382,7 +398,8 @@ class NeuralRecon(nn.Module):
             else:
                 prev_local = sites[keep] * interval - origin_t
                 prev_feat = torch.cat([h_new[keep], tsdf[keep, None], occ[keep, None]], 1)
-        self._substitute_tsdf(state, origin_t, final_coords, final_tsdf)
+        if not (result.empty and mode == "integrate" and empty_fragment == "keep"):
+            self._substitute_tsdf(state, origin_t, final_coords, final_tsdf)
         if record_new is not None:
             state.bundle_sites.setdefault(key, []).append(record_new)
         elif mode == "deintegrate" and key is not None:
