@@ -149,6 +149,56 @@ def test_update_repredicts_only_near_changed_blocks(tiny_net):
     assert rec.last_predicted_blocks < rec.volume.n_blocks
 
 
+def test_full_reprediction_is_the_whole_volume_pass_and_local_differs(tiny_net):
+    frames = _frames(2, seed=5)
+    far = [Frame(index=10 + i, image=f.image, intrinsics=K) for i, f in enumerate(frames)]
+    far_bundle = lambda x: Bundle(1, far, np.stack([_pose(x + 0.1 * i) for i in range(2)]))  # noqa: E731
+    recs = {mode: AtlasReconstruction(tiny_net, reprediction=mode) for mode in ("local", "full")}
+    for rec in recs.values():
+        AtlasIntegrator().integrate(rec, _bundle(0, frames))
+        AtlasIntegrator().integrate(rec, far_bundle(3.0))
+        AtlasDeintegrator().deintegrate(rec, far_bundle(3.0))
+        AtlasIntegrator().integrate(rec, far_bundle(3.05))
+        rec.dense_tsdf()
+    _assert_same_volume(_vol_state(recs["local"]), _vol_state(recs["full"]))
+    full = recs["full"]
+    whole = full.predict_full()
+    lo, _ = full.block_bounds()
+    b = full.block_size
+    assert set(full.tsdf_blocks) == set(full.volume.blocks()) == set(recs["local"].tsdf_blocks)
+    for key, block in full.tsdf_blocks.items():
+        r = [(key[d] - int(lo[d])) * b for d in range(3)]
+        assert np.array_equal(block, whole[r[0]:r[0] + b, r[1]:r[1] + b, r[2]:r[2] + b]), key
+    diff = [np.abs(recs["local"].tsdf_blocks[k] - full.tsdf_blocks[k]).max() for k in full.tsdf_blocks]
+    assert max(diff) > 0  # the local pass's margin is a real (small) approximation
+    with pytest.raises(ConfigError, match="method.reprediction"):
+        AtlasReconstruction(tiny_net, reprediction="global")
+
+
+def test_volume_bounds_fill_the_box_past_max_depth_and_stay_exact(tiny_net):
+    frames = _frames(4, seed=2)
+    box = [[-1.0, -1.0, 0.0], [1.5, 1.0, 4.0]]  # the network's max_depth is 2 m; the box reaches 4 m
+    capped = AtlasReconstruction(tiny_net)
+    filled = AtlasReconstruction(tiny_net, volume_bounds=box)
+    deeper = AtlasReconstruction(tiny_net, max_depth=4.0)
+    for rec in (capped, filled, deeper):
+        rec.apply(_bundle(0, frames), +1)
+    ijk_of = lambda rec: rec.volume.state_dict()["keys"]  # noqa: E731 - block keys
+    z_reach = lambda rec: float(torch.as_tensor(ijk_of(rec))[:, 2].max() + 1) * 8 * 0.1  # noqa: E731
+    assert z_reach(capped) < 2.9 and z_reach(filled) >= 3.9 and z_reach(deeper) >= 3.9
+    lo_blocks = torch.as_tensor(ijk_of(filled)).min(0).values
+    assert bool((lo_blocks >= torch.tensor([-2, -2, 0])).all())  # clipped to the box (blocks of 0.8 m)
+    before = filled.volume.state_dict()
+    filled.apply(_bundle(1, frames[:2], shift=0.2), +1)
+    filled.apply(_bundle(1, frames[:2], shift=0.2), -1)
+    _assert_same_volume(filled.volume.state_dict(), before)
+    for bad in ([[0, 0, 0], [0, 1, 1]], [[0, 0], [1, 1]], "box"):
+        with pytest.raises(ConfigError, match="method.volume_bounds"):
+            AtlasReconstruction(tiny_net, volume_bounds=bad)
+    with pytest.raises(ConfigError, match="method.max_depth"):
+        AtlasReconstruction(tiny_net, max_depth=-1.0)
+
+
 def test_state_dict_round_trip_and_mesh(tiny_net):
     rec = AtlasReconstruction(tiny_net)
     AtlasIntegrator().integrate(rec, _bundle(0, _frames(3)))

@@ -9,6 +9,9 @@ store: features         # features: keep each keyframe's feature map (fast F-) |
 margin_blocks: 1        # re-predict the TSDF this many blocks (of block_size voxels) around a change
 context_blocks: 1       # extra input blocks around the re-predicted region
 block_size: 8           # voxels per block edge of the sparse feature volume (multiple of 8)
+reprediction: local     # local: re-predict the TSDF around changed blocks | full: every block at each event (the original)
+max_depth: null         # metres the rays are back-projected to; null = the network's max_depth (3 m)
+volume_bounds: null     # [[x0, y0, z0], [x1, y1, z1]] metres: fill this fixed box with no depth cap (the original)
 frac_bits: 16           # fixed-point bits of the stored feature sums (exact de-integration)
 threads: 1              # torch intra-op threads
 # Architecture; null = take it from the weights file. The official values are

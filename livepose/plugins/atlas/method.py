@@ -78,15 +78,21 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     context = int(get(cfg, "context_blocks", 1))
     block_size = int(get(cfg, "block_size", 8))
     frac_bits = int(get(cfg, "frac_bits", 16))
-    AtlasReconstruction(net, store, margin, context, block_size, frac_bits)  # validate the settings now
+    reprediction = str(get(cfg, "reprediction", "local"))
+    max_depth = get(cfg, "max_depth", None)
+    bounds = to_plain(get(cfg, "volume_bounds", None))
+    extra = {"reprediction": reprediction, "max_depth": max_depth, "volume_bounds": bounds}
+    AtlasReconstruction(net, store, margin, context, block_size, frac_bits, **extra)  # validate the settings now
 
     def new_reconstruction() -> AtlasReconstruction:
-        return AtlasReconstruction(net, store, margin, context, block_size, frac_bits)
+        return AtlasReconstruction(net, store, margin, context, block_size, frac_bits, **extra)
 
     return MethodParts(
         new_reconstruction=new_reconstruction,
         integrator=AtlasIntegrator(),
         deintegrator=AtlasDeintegrator(),
         info={"integration": "linear (features)", "store": store, "voxel_size": net.cfg.voxel_size,
+              "reprediction": reprediction, "max_depth": max_depth if max_depth is not None else net.cfg.max_depth,
+              "volume_bounds": bounds,
               "receptive_radius_voxels": net.receptive_radius_voxels(), **info},
     )

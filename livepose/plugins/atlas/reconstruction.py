@@ -27,6 +27,9 @@ from livepose.plugins.atlas.volume import BlockFeatureVolume
 
 FEATURE_STRIDE = 4
 STORE_MODES = ("features", "images")
+#: local: after an event the 3D net runs around the changed blocks only (livepose);
+#: full: over every allocated block, as the original runs it over its whole volume
+REPREDICTION_MODES = ("local", "full")
 
 
 def preprocess(frame: Frame, image_size: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
@@ -68,6 +71,13 @@ class AtlasReconstruction(Reconstruction):
         context_blocks: extra blocks of input around the re-predicted region so that
             its border sees real neighbours rather than zero padding.
         block_size: voxels per block edge; a multiple of the net's divisor.
+        reprediction: ``local`` (around the changed blocks) or ``full`` (every block,
+            the original's whole-volume pass; slower, no margin error).
+        max_depth: camera depth (metres) the rays are back-projected to; None = the
+            network's ``max_depth`` (3 m).
+        volume_bounds: ((x0, y0, z0), (x1, y1, z1)) world metres: back-project into this
+            fixed box with no depth cap, as the original fills its fixed volume (rays
+            stop at the box's walls instead of at ``max_depth``).
     """
 
     def __init__(
@@ -78,9 +88,19 @@ class AtlasReconstruction(Reconstruction):
         context_blocks: int = 1,
         block_size: int = 8,
         frac_bits: int = 16,
+        reprediction: str = "local",
+        max_depth: Optional[float] = None,
+        volume_bounds: Optional[Any] = None,
     ) -> None:
         if store not in STORE_MODES:
             raise ConfigError(f"method.store: expected one of {list(STORE_MODES)}, got {store!r}")
+        if reprediction not in REPREDICTION_MODES:
+            raise ConfigError(f"method.reprediction: expected one of {list(REPREDICTION_MODES)}, got {reprediction!r}")
+        if max_depth is not None and not (isinstance(max_depth, (int, float)) and math.isfinite(max_depth) and max_depth > 0):
+            raise ConfigError(f"method.max_depth: expected a positive depth in metres or null, got {max_depth!r}")
+        self.reprediction = reprediction
+        self.max_depth = float(max_depth) if max_depth is not None else float(net.cfg.max_depth)
+        self.volume_bounds = _check_bounds(volume_bounds)
         if block_size % net.cfg.divisor:
             raise ConfigError(f"method.block_size: {block_size} is not a multiple of the 3D net's divisor {net.cfg.divisor}")
         if margin_blocks < 0 or context_blocks < 0:
@@ -118,7 +138,23 @@ class AtlasReconstruction(Reconstruction):
         """Avg+ (sign=+1) or Avg- (sign=-1) of every frame of ``bundle`` with its poses."""
         for frame, pose in zip(bundle.frames, bundle.poses):
             feats, k_feat = self.frame_features(frame)
-            self.volume.add_frame(feats, k_feat, pose, self.cfg.max_depth, sign=sign)
+            depth, bounds = self._ray_reach(pose)
+            if depth > 0:
+                self.volume.add_frame(feats, k_feat, pose, depth, sign=sign, bounds=bounds)
+
+    def _ray_reach(self, pose: np.ndarray) -> tuple[float, Optional[tuple[np.ndarray, np.ndarray]]]:
+        """How far a frame's rays go: ``max_depth``, or with ``volume_bounds`` up to the
+        farthest corner of the box (camera depth) and clipped to it (voxel indices)."""
+        if self.volume_bounds is None:
+            return self.max_depth, None
+        lo, hi = self.volume_bounds
+        corners = np.array([[lo[0] if a else hi[0], lo[1] if b else hi[1], lo[2] if c else hi[2]]
+                            for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        world_to_cam = np.linalg.inv(np.asarray(pose, dtype=np.float64))
+        z = corners @ world_to_cam[2, :3] + world_to_cam[2, 3]
+        vs = self.cfg.voxel_size
+        box = (np.ceil(lo / vs - 1e-9).astype(np.int64), np.floor(hi / vs + 1e-9).astype(np.int64))
+        return float(z.max()), box
 
     # ------------------------------------------------------------------ prediction
 
@@ -137,8 +173,12 @@ class AtlasReconstruction(Reconstruction):
         dirty = self.volume.dirty
         if not dirty:
             return 0
-        region = self._dilate(dirty, self.margin_blocks)
-        write = {k for k in region if self.volume.has_block(k)}
+        if self.reprediction == "full":
+            write = set(self.volume.blocks())
+            region = set(self.tsdf_blocks) | write
+        else:
+            region = self._dilate(dirty, self.margin_blocks)
+            write = {k for k in region if self.volume.has_block(k)}
         for key in region - write:
             self.tsdf_blocks.pop(key, None)  # emptied by a de-integration
         self.volume.dirty = set()
@@ -240,6 +280,19 @@ class AtlasReconstruction(Reconstruction):
         cache = sum(v.numel() * v.element_size() for v in self.feature_cache.values())
         tsdf = sum(v.nbytes for v in self.tsdf_blocks.values())
         return int(self.volume.memory_bytes() + cache + tsdf)
+
+
+def _check_bounds(value: Any) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """``volume_bounds`` as (lo (3,), hi (3,)) float64 metres, or None."""
+    if value is None:
+        return None
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.shape != (2, 3) or not np.all(np.isfinite(arr)) or not np.all(arr[1] > arr[0]):
+        raise ConfigError(f"method.volume_bounds: expected [[x0, y0, z0], [x1, y1, z1]] in metres with x1 > x0 ..., got {value!r}")
+    return arr[0].copy(), arr[1].copy()
 
 
 class AtlasIntegrator(Integrator):

@@ -212,14 +212,16 @@ class BlockFeatureVolume:
                     self._free.append(slot)
 
     def add_frame(
-        self, features: torch.Tensor, intrinsics_feat: np.ndarray, pose: np.ndarray, max_depth: float, sign: int = 1
+        self, features: torch.Tensor, intrinsics_feat: np.ndarray, pose: np.ndarray, max_depth: float, sign: int = 1,
+        bounds: Optional[tuple[np.ndarray, np.ndarray]] = None,
     ) -> int:
         """Back-project one frame's fixed-point feature map (C, h, w) int64 and add or
-        subtract it. Returns the number of voxels touched."""
+        subtract it (``bounds``: inclusive voxel box the rays are clipped to). Returns the
+        number of voxels touched."""
         c, h, w = features.shape
         if c != self.channels:
             raise ValueError(f"feature map has {c} channels, the volume holds {self.channels}")
-        ijk, pix = backproject_frame((h, w), intrinsics_feat, pose, self.voxel_size, max_depth)
+        ijk, pix = backproject_frame((h, w), intrinsics_feat, pose, self.voxel_size, max_depth, bounds)
         values = features.reshape(c, h * w).T[pix]
         self.accumulate(ijk, values, sign)
         return int(ijk.shape[0])
