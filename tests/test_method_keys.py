@@ -29,7 +29,7 @@ def test_a_misspelt_key_is_refused_naming_it_and_the_valid_ones(name):
 
 def test_several_unknown_keys_are_all_named():
     cfg = compose("run", ["+method.colour=false", "+method.trunc=4"])
-    with pytest.raises(ConfigError, match="unknown keys colour, trunc; valid keys: block_size, color, max_depth"):
+    with pytest.raises(ConfigError, match="unknown keys colour, trunc; valid keys: block_size, carve_free_space, color, max_depth"):
         check_method_keys(cfg.method)
 
 
