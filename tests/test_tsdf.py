@@ -552,11 +552,11 @@ def test_vertex_merge_is_trimeshs(frames, monkeypatch, collide):
         np.testing.assert_array_equal(inverse[faces], ref_f)
 
 
-@pytest.mark.parametrize("color", [True, False])
-def test_replace_depth_is_deintegrate_then_integrate_and_remeshes_only_changes(frames, color):
+@pytest.mark.parametrize("color,carve", [(True, False), (False, False), (False, True)])
+def test_replace_depth_is_deintegrate_then_integrate_and_remeshes_only_changes(frames, color, carve):
     from livepose.core.tsdf.mesh import extract_mesh
 
-    vol = fuse(frames, [0, 1, 2], new_volume(block_size=2, color=color))
+    vol = fuse(frames, [0, 1, 2], new_volume(block_size=2, color=color, carve_free_space=carve))
     ref = vol.copy()
     vol.extract_mesh()
     d, c, p = frames[1]
