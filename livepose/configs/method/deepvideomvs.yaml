@@ -20,7 +20,8 @@ voxel_size: 0.04                # TSDF, metres
 trunc_voxels: 3
 max_depth: 3.0                  # depth beyond this is not fused
 color: true
-carve_free_space: false         # true: also fuse the free space in front of the surface (+1), as the original's fusion does
+carve_free_space: true          # also fuse the free space in front of the surface (+1), as the original's dense fusion does
+                                # (docs/deepvideomvs.md: better on both scenes; false = the truncation band only)
 weight: 1.0
 threads: null                   # torch threads for inference (null = leave as is)
 

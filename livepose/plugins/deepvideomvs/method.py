@@ -316,7 +316,7 @@ def build(cfg: Mapping[str, Any]) -> MethodParts:
     if not isinstance(recompute, bool):
         raise ConfigError(f"method.recompute_depth_on_update: expected true or false, got {recompute!r}")
     color = bool(get(cfg, "color", True))
-    carve = get(cfg, "carve_free_space", False)
+    carve = get(cfg, "carve_free_space", True)
     if not isinstance(carve, bool):
         raise ConfigError(f"method.carve_free_space: expected true or false, got {carve!r}")
     voxel_size = _positive(cfg, "voxel_size", 0.04)
