@@ -13,7 +13,8 @@ from livepose.core.config import compose
 from livepose.core.scheduler import FilterConfig
 
 CONFIGS = Path(livepose.configs.__file__).parent
-METHOD_CONFIGS = sorted(p.stem for p in (CONFIGS / "method").glob("*.yaml"))
+# yaml files, plus the methods whose typed config is their ConfigStore node (MethodSpec.config: rgbd)
+METHOD_CONFIGS = sorted({p.stem for p in (CONFIGS / "method").glob("*.yaml")} | {"rgbd"})
 STRATEGY_CONFIGS = sorted(p.stem for p in (CONFIGS / "strategy").glob("*.yaml"))
 FILTER_CONFIGS = sorted(p.stem for p in (CONFIGS / "filter").glob("*.yaml"))
 
@@ -36,8 +37,9 @@ def test_every_method_strategy_pair_composes(method, strategy):
 
 
 def test_rgbd_config_names_the_registered_method():
-    assert "rgbd" in METHOD_CONFIGS
-    assert OmegaConf.load(CONFIGS / "method" / "rgbd.yaml").name in plugins.registry("method")
+    assert not (CONFIGS / "method" / "rgbd.yaml").exists()  # its dataclass is the config (no yaml)
+    spec = plugins.get_method("rgbd")
+    assert spec.config is not None and compose("run", ["method=rgbd"]).method.name == "rgbd"
 
 
 @pytest.mark.parametrize("name", FILTER_CONFIGS)

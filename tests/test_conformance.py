@@ -171,3 +171,139 @@ def test_the_public_api_exports_the_engine_the_session_and_the_callbacks():
     assert {"TSDFVolume", "OnlineSession", "RunCallback", "RunContext", "BundleChange", "run_online"} <= set(livepose.__all__)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         livepose.nope  # noqa: B018
+
+
+TYPED_PLUGIN = textwrap.dedent(
+    '''
+    """A third-party method with no yaml: its options are a dataclass on MethodSpec.config."""
+    from dataclasses import dataclass
+
+    from livepose import Deintegrator, Integrator, MethodParts, MethodSpec, Reconstruction, TSDFVolume, hookimpl
+    from livepose.core.validation import setting
+
+
+    @dataclass
+    class TypedConfig:
+        voxel_size: float = setting(0.08, "metres", gt=0)
+        color: bool = setting(False, "vertex colours")
+
+
+    class Scene(Reconstruction):
+        def __init__(self, cfg):
+            self.volume = TSDFVolume(voxel_size=cfg.voxel_size, color=cfg.color)
+
+        def extract_mesh(self):
+            return self.volume.extract_mesh()
+
+        def state_dict(self):
+            return {"volume": self.volume.state_dict()}
+
+        def load_state_dict(self, state):
+            self.volume.load_state_dict(state["volume"])
+
+        def memory_bytes(self):
+            return self.volume.memory_bytes()
+
+
+    class Fuse(Integrator):
+        def integrate(self, scene, bundle):
+            for frame, pose in zip(bundle.frames, bundle.poses):
+                scene.volume.integrate(frame.depth, frame.intrinsics, pose)
+
+
+    class Unfuse(Deintegrator):
+        def deintegrate(self, scene, bundle):
+            for frame, pose in zip(bundle.frames, bundle.poses):
+                scene.volume.deintegrate(frame.depth, frame.intrinsics, pose)
+
+
+    BUILT = []
+
+
+    def build(cfg):
+        assert isinstance(cfg, TypedConfig), cfg  # a validated instance, not a mapping
+        BUILT.append(cfg)
+        return MethodParts(lambda: Scene(cfg), Fuse(), Unfuse(), info={"integration": "typed TSDF"})
+
+
+    @hookimpl
+    def register_methods():
+        return [MethodSpec(name="typed", description="test-only", build=build, needs_depth=True, config=TypedConfig)]
+    '''
+)
+
+
+@pytest.fixture
+def typed_plugin(tmp_path, monkeypatch):
+    (tmp_path / "typed_plugin.py").write_text(TYPED_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("LIVEPOSE_PLUGINS", "typed_plugin")
+    monkeypatch.delitem(sys.modules, "typed_plugin", raising=False)
+    plugins.reset_plugin_manager()
+    yield sys.modules.get("typed_plugin") or __import__("typed_plugin")
+    plugins.reset_plugin_manager()
+
+
+def test_a_method_with_a_typed_config_needs_no_yaml(typed_plugin, capsys):
+    from livepose.core import cli
+    from livepose.core.config import compose
+    from livepose.core.errors import ConfigError
+    from livepose.core.method_config import build_method
+
+    assert cli.main(["plugins"]) == 0 and "typed" in capsys.readouterr().out
+    cfg = compose("run", ["method=typed", "method.voxel_size=0.1"])
+    assert cfg.method.name == "typed" and cfg.method.voxel_size == 0.1 and cfg.method.color is False
+    with pytest.raises(ConfigError, match="voxel_sise"):
+        compose("run", ["method=typed", "method.voxel_sise=0.1"])  # Hydra refuses it while composing
+    with pytest.raises(ConfigError, match="method=typed: unknown key voxel_sise; valid keys: color, voxel_size"):
+        build_method(plugins.get_method("typed"), compose("run", ["method=typed", "+method.voxel_sise=0.1"]).method)
+    with pytest.raises(ConfigError, match=r"method.voxel_size: expected a finite number > 0, got -1"):
+        build_method(plugins.get_method("typed"), compose("run", ["method=typed", "method.voxel_size=-1"]).method)
+    assert cli.main(["run", "method=typed", "method.voxel_size=0.1", "--cfg", "job"]) == 0
+    assert "name: typed" in capsys.readouterr().out
+    report = check_method("typed", strategies=["deintegrate", "perfect_deintegrate"])
+    assert "exact: integrate A, B then de-integrate B gives A" in report.passed
+    assert typed_plugin.BUILT and all(isinstance(c, typed_plugin.TypedConfig) for c in typed_plugin.BUILT)
+
+
+def test_a_config_that_is_not_a_dataclass_or_has_a_name_field_is_refused():
+    from dataclasses import dataclass
+
+    from livepose import MethodSpec
+
+    with pytest.raises(ValueError, match="config must be a dataclass type"):
+        MethodSpec(name="x", description="", build=lambda c: None, config=dict)
+
+    @dataclass
+    class Named:
+        name: str = "x"
+
+    with pytest.raises(ValueError, match="must not have a 'name' field"):
+        MethodSpec(name="x", description="", build=lambda c: None, config=Named)
+
+
+def test_a_yaml_may_override_a_typed_configs_defaults_and_stays_typed(typed_plugin, tmp_path):
+    from livepose.core.config import compose
+    from livepose.core.errors import ConfigError
+
+    conf = tmp_path / "typed_yaml" / "method"
+    conf.mkdir(parents=True)
+    (conf / "typed_big.yaml").write_text("defaults: [typed_schema, _self_]\nvoxel_size: 0.2\n")
+    cfg = compose("run", ["method=typed_big", f"hydra.searchpath=[file://{tmp_path / 'typed_yaml'}]"])
+    assert cfg.method.name == "typed" and cfg.method.voxel_size == 0.2 and cfg.method.color is False
+    with pytest.raises(ConfigError, match="voxel_size"):
+        compose("run", ["method=typed_big", f"hydra.searchpath=[file://{tmp_path / 'typed_yaml'}]", "method.voxel_size=abc"])
+
+
+def test_run_help_lists_the_installed_methods_with_their_fields(typed_plugin, capsys):
+    from livepose.core import cli
+
+    with pytest.raises(SystemExit) as exc:  # Hydra's help exits 0 after printing
+        cli.main(["run", "--help"])
+    assert exc.value.code in (0, None)
+    out = capsys.readouterr().out
+    for name in ("rgbd", "deepvideomvs", "atlas", "neuralrecon", "typed"):
+        assert f"  {name} [" in out
+    assert "voxel_size (0.04): metres: TSDF voxel edge" in out  # rgbd's typed field with its doc
+    assert "voxel_size (0.08): metres" in out and "exact_site_removal (False)" in out  # a plugin's, a yaml's
+    assert "Powered by Hydra" in out or "override" in out.lower()  # Hydra's own help follows

@@ -10,7 +10,7 @@ from livepose.core.method_keys import check_method_keys, method_yaml
 from livepose.core.plugins import iter_names
 from livepose.core.runner import run_online
 
-BUNDLED = ("rgbd", "deepvideomvs", "atlas", "neuralrecon")
+BUNDLED = ("deepvideomvs", "atlas", "neuralrecon")  # the methods with a yaml (rgbd's config is a dataclass)
 
 
 @pytest.mark.parametrize("name", BUNDLED)
@@ -28,8 +28,8 @@ def test_a_misspelt_key_is_refused_naming_it_and_the_valid_ones(name):
 
 
 def test_several_unknown_keys_are_all_named():
-    cfg = compose("run", ["+method.colour=false", "+method.trunc=4"])
-    with pytest.raises(ConfigError, match="unknown keys colour, trunc; valid keys: block_size, carve_free_space, color, max_depth"):
+    cfg = compose("run", ["method=atlas", "+method.colour=false", "+method.trunc=4"])
+    with pytest.raises(ConfigError, match="unknown keys colour, trunc; valid keys: block_size, context_blocks"):
         check_method_keys(cfg.method)
 
 

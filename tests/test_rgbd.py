@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
 
 import livepose
 from livepose import Bundle, Frame
 from livepose.core.errors import ConfigError
+from livepose.core.config import compose
 from livepose.core.plugins import get_method
+from livepose.plugins.rgbd.config import RGBDConfig
 
-CONFIG = Path(livepose.__file__).parent / "configs" / "method" / "rgbd.yaml"
 K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
 
 
@@ -37,13 +37,14 @@ def bundle(bid: int, frames: list[Frame], shift: float = 0.0) -> Bundle:
 
 @pytest.fixture()
 def parts():
-    return get_method("rgbd").build(OmegaConf.load(CONFIG))
+    return get_method("rgbd").build(RGBDConfig())
 
 
 def test_rgbd_is_registered_with_exact_deintegration():
     spec = get_method("rgbd")
     assert spec.deintegration == "exact" and spec.needs_depth
-    cfg = OmegaConf.load(CONFIG)
+    assert spec.config is RGBDConfig
+    cfg = compose("run", ["method=rgbd"]).method
     assert cfg.name == "rgbd" and cfg.voxel_size == 0.04 and cfg.trunc_voxels == 3 and cfg.color is True
 
 
@@ -97,7 +98,25 @@ def test_missing_depth_is_a_clear_error(parts):
 @pytest.mark.parametrize("field,value", [("voxel_size", -1), ("trunc_voxels", "abc"), ("color", "yes"), ("block_size", 1),
                                          ("carve_free_space", "yes")])
 def test_bad_config_names_the_field(field, value):
-    cfg = OmegaConf.load(CONFIG)
-    cfg[field] = value
+    cfg = {"name": "rgbd", field: value}
     with pytest.raises(ConfigError, match=f"method.{field}"):
         get_method("rgbd").build(cfg)
+
+
+@pytest.mark.parametrize("override,message", [
+    ("+method.voxel_sise=0.02", r"method=rgbd: unknown key voxel_sise; valid keys: block_size, color, max_depth"),
+    ("method.block_size=40", r"method.block_size: expected an integer >= 2 and <= 32, got 40"),
+])
+def test_the_typed_config_refuses_bad_overrides_before_the_build(override, message, tmp_path):
+    from livepose.core.method_config import build_method
+
+    cfg = compose("run", [override])
+    with pytest.raises(ConfigError, match=message):
+        build_method(get_method("rgbd"), cfg.method)
+
+
+def test_a_wrong_type_fails_while_composing_naming_the_key():
+    with pytest.raises(ConfigError, match="method.voxel_size"):
+        compose("run", ["method.voxel_size=abc"])
+    with pytest.raises(ConfigError, match="voxel_sise"):  # without '+' Hydra refuses the unknown key itself
+        compose("run", ["method.voxel_sise=0.02"])

@@ -44,6 +44,13 @@ if not OmegaConf.has_resolver("livepose_scene"):
     OmegaConf.register_new_resolver("livepose_scene", scene_label)
 
 
+def _register_typed_configs() -> None:
+    """Methods' config dataclasses into Hydra's ConfigStore (``method/<name>``), before any composition."""
+    from livepose.core.method_config import register_method_configs
+
+    register_method_configs()
+
+
 def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConfig:
     """Compose ``config_name`` with hydra overrides, outside of ``@hydra.main``.
 
@@ -59,6 +66,7 @@ def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConf
     from livepose.core.errors import ConfigError
 
     GlobalHydra.instance().clear()
+    _register_typed_configs()
     try:
         with initialize_config_module(config_module=CONFIG_MODULE, version_base=VERSION_BASE):
             cfg = hydra_compose(config_name=config_name, overrides=list(overrides), return_hydra_config=False)
@@ -84,6 +92,7 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
 
     from livepose.core.errors import ConfigError, OutputError
 
+    _register_typed_configs()
     old_argv, old_full = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
     sys.argv = [prog, *argv]
     os.environ["HYDRA_FULL_ERROR"] = "1"

@@ -218,6 +218,13 @@ class MethodSpec:
             ``align_gravity=auto`` then rotates a scene whose up is off +z.
         train: for learned methods, ``train(cfg)`` runs ``livepose train method=<name>``
             with the whole composed train config; returns a dict of final figures.
+        config: the method's options as a dataclass (fields with defaults and a doc each,
+            :func:`livepose.core.validation.setting` for ranges; no ``name`` field).
+            livepose registers it in Hydra's ConfigStore as ``method/<name>`` (and
+            ``method/<name>_schema``), so the method needs no yaml; unknown keys and wrong
+            types fail when the config is composed, ranges before the method is built;
+            ``build`` then receives an instance of it. None: ``build`` receives the
+            composed node of the method's yaml (its keys are checked against the yaml).
     """
 
     name: str
@@ -227,8 +234,17 @@ class MethodSpec:
     needs_depth: bool = False
     z_up: bool = False
     train: Optional[Callable[[Mapping[str, Any]], Any]] = None
+    config: Optional[type] = None
 
     def __post_init__(self) -> None:
+        if self.config is not None:
+            import dataclasses
+
+            if not (isinstance(self.config, type) and dataclasses.is_dataclass(self.config)):
+                raise ValueError(f"method {self.name!r}: config must be a dataclass type, got {self.config!r}")
+            if "name" in {f.name for f in dataclasses.fields(self.config)}:
+                raise ValueError(f"method {self.name!r}: config {self.config.__name__} must not have a 'name' field "
+                                 "(livepose adds the registry name)")
         if not self.name or self.name != self.name.strip().lower() or " " in self.name:
             raise ValueError(f"method name must be a lower-case slug, got {self.name!r}")
         if self.deintegration not in ("exact", "learned", "none"):

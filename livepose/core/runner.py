@@ -40,7 +40,7 @@ from livepose.core.callbacks import BundleChange, RunCallback, RunContext, StepF
 from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError, DataFormatError, LiveposeError, OutputError
 from livepose.core.scheduler import Event, LazyFrame, OnlineSession, make_strategy
-from livepose.core.method_keys import check_method_keys
+from livepose.core.method_config import build_method
 from livepose.core.validation import check_keys, node_from_config, setting
 from livepose.core.viewer import make_viewer, viewer_config
 from livepose.core.viewer.meshes import MESH_SEQUENCE_DIR, CheckpointMeshes
@@ -405,9 +405,8 @@ def _setup(cfg: Any, settings: RunSettings) -> _Setup:
     raw_dataset = dataset
     dataset, stream = _align_gravity(settings.align_gravity, method_spec, dataset, stream)
     strategy = make_strategy(get(cfg, "strategy"))
-    check_method_keys(get(cfg, "method"))  # a misspelt +method.<key> names itself (core/method_keys.py)
-    parts = _plugin_step("method", method_name, lambda: method_spec.build(get(cfg, "method")))
-    parts.info.setdefault("name", method_name)
+    # typed config (MethodSpec.config) or the yaml's keys checked; parts checked against the interfaces
+    parts = _plugin_step("method", method_name, lambda: build_method(method_spec, get(cfg, "method")))
     session = _plugin_step("method", method_name, lambda: OnlineSession(parts, strategy, get(cfg, "filter")))
     n = len(dataset) if settings.max_frames is None else min(len(dataset), settings.max_frames)
     inputs = run_inputs(to_plain(cfg), dataset=raw_dataset, stream_file=stream.meta.get("file"),

@@ -116,7 +116,7 @@ def node_from_config(cls: type[T], cfg: Any, prefix: str, label: Optional[str] =
 
 def check_value(value: Any, annotation: Any, key: str, meta: Optional[Mapping[str, Any]] = None) -> Any:
     """``value`` converted to ``annotation`` and checked against ``meta``'s range; ConfigError naming ``key``."""
-    meta = meta or {}
+    meta = {**(meta or {}), "_key": key}
     ok, out = _convert(value, annotation, meta)
     if not ok:
         raise ConfigError(f"{key}: expected {_describe(annotation, meta)}, got {value!r:.80}")
@@ -127,6 +127,12 @@ def _convert(value: Any, annotation: Any, meta: Mapping[str, Any]) -> tuple[bool
     origin = typing.get_origin(annotation)
     if annotation is Any:
         return True, value
+    if isinstance(annotation, type) and is_dataclass(annotation):  # a nested settings node (method.train)
+        if isinstance(value, annotation):
+            return True, value
+        if not isinstance(value, Mapping):
+            return False, None
+        return True, node_from_config(annotation, value, meta.get("_key", ""), ignore=())
     if origin is Union:
         for option in typing.get_args(annotation):
             ok, out = _convert(value, option, meta)

@@ -108,8 +108,8 @@ def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60
     from livepose.core.config import compose
     from livepose.core.datasets import open_dataset
     from livepose.core.errors import LiveposeError
-    from livepose.core.interfaces import (Bundle, MethodParts, MethodSpec, check_method_parts, check_reconstruction)
-    from livepose.core.method_keys import check_method_keys
+    from livepose.core.interfaces import Bundle, MethodSpec, check_reconstruction
+    from livepose.core.method_config import build_method
     from livepose.core.plugins import get_method, iter_names
     from livepose.core.scheduler import OnlineSession
     from livepose.core.scheduler.strategies import make_strategy
@@ -123,11 +123,7 @@ def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60
     cfg = compose("run", [f"method={name}", "dataset=synthetic", f"dataset.n_frames={n_frames}", f"dataset.loops={loops:.4f}",
                           f"dataset.height={height}", f"dataset.width={width}", *overrides])
     try:
-        check_method_keys(cfg.method)
-        parts = spec.build(cfg.method)
-        if isinstance(parts, MethodParts):
-            parts.info.setdefault("name", name)
-        check_method_parts(parts, name)
+        parts = build_method(spec, cfg.method)  # typed config or yaml keys checked, parts against the interfaces
         new = lambda: check_reconstruction(parts.new_reconstruction(), name)  # noqa: E731
         new()
     except LiveposeError as exc:

@@ -77,9 +77,34 @@ def _record_failure(out_dir: str, exc: Exception) -> None:
         pass  # the folder itself is what failed: the log line above is the record
 
 
+def methods_help() -> str:
+    """The installed methods (plugins included) with their config fields, for ``livepose run --help``."""
+    from omegaconf import OmegaConf
+
+    from livepose.core.method_keys import method_yaml
+    from livepose.core.plugins import registry
+    from livepose.core.validation import describe_fields
+
+    lines = ["Installed methods (method=NAME; fields: method.FIELD=VALUE):"]
+    for name, reg in sorted(registry("method").items()):
+        spec = reg.spec
+        lines.append(f"  {name} [{reg.plugin}]: {spec.description}")
+        if spec.config is not None:
+            fields = describe_fields(spec.config).splitlines()
+        else:
+            path = method_yaml(name)
+            node = OmegaConf.to_container(OmegaConf.load(path), resolve=False) if path else {}
+            fields = [f"{k} ({v!r})" if not isinstance(v, dict) else f"{k} (a node)"
+                      for k, v in (node or {}).items() if k not in ("name", "defaults")]
+        lines += [f"      {f}" for f in fields]
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     from livepose.core.config import hydra_app
 
+    if any(a in ("-h", "--help") for a in argv):
+        print(methods_help() + "\n", flush=True)
     check_group_names(argv)
     errors: list = []
     hydra_app("run", lambda cfg: run_task(cfg, errors), argv, "livepose run")

@@ -5,6 +5,7 @@ third-party method would be; see docs/writing_a_method.md, which uses it as the 
 """
 
 from livepose import MethodSpec, hookimpl
+from livepose.plugins.rgbd.config import RGBDConfig
 
 
 def _build(cfg):
@@ -22,5 +23,6 @@ def register_methods():
             build=_build,
             deintegration="exact",
             needs_depth=True,
+            config=RGBDConfig,  # method/rgbd in Hydra's ConfigStore: no yaml
         )
     ]

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from livepose.core.config import get
-from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
 from livepose.core.tsdf import TSDFVolume
+from livepose.core.validation import node_from_config
+from livepose.plugins.rgbd.config import RGBDConfig
 
-__all__ = ["RGBDReconstruction", "RGBDIntegrator", "RGBDDeintegrator", "build"]
+__all__ = ["RGBDConfig", "RGBDReconstruction", "RGBDIntegrator", "RGBDDeintegrator", "build"]
 
 
 class RGBDReconstruction(Reconstruction):
@@ -73,32 +73,12 @@ class RGBDDeintegrator(Deintegrator):
                             color=frame.image if self.color else None)
 
 
-def _number(cfg: Any, key: str, default: float, positive: bool = True) -> float:
-    value = get(cfg, key, default)
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"method.{key}: expected a number, got {value!r}") from None
-    if positive and not out > 0:
-        raise ConfigError(f"method.{key}: expected a positive number, got {value!r}")
-    return out
-
-
-def build(cfg: Mapping[str, Any]) -> MethodParts:
-    """Build the rgbd parts from the composed ``method`` config node (configs/method/rgbd.yaml)."""
-    voxel_size = _number(cfg, "voxel_size", 0.04)
-    trunc_voxels = _number(cfg, "trunc_voxels", 3.0)
-    max_depth = _number(cfg, "max_depth", 3.0)
-    weight = _number(cfg, "weight", 1.0)
-    block_size = get(cfg, "block_size", 8)
-    if not isinstance(block_size, int) or not 2 <= block_size <= 32:
-        raise ConfigError(f"method.block_size: expected an integer in 2..32, got {block_size!r}")
-    color = get(cfg, "color", True)
-    if not isinstance(color, bool):
-        raise ConfigError(f"method.color: expected true or false, got {color!r}")
-    carve = get(cfg, "carve_free_space", False)
-    if not isinstance(carve, bool):
-        raise ConfigError(f"method.carve_free_space: expected true or false, got {carve!r}")
+def build(cfg: RGBDConfig | Mapping[str, Any]) -> MethodParts:
+    """The rgbd parts from an :class:`RGBDConfig` (a mapping of its fields is checked into one)."""
+    if not isinstance(cfg, RGBDConfig):
+        cfg = node_from_config(RGBDConfig, cfg, "method", label="method=rgbd")
+    voxel_size, trunc_voxels, max_depth = cfg.voxel_size, cfg.trunc_voxels, cfg.max_depth
+    weight, block_size, color, carve = cfg.weight, cfg.block_size, cfg.color, cfg.carve_free_space
 
     def new_reconstruction() -> RGBDReconstruction:
         return RGBDReconstruction(TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
