@@ -219,3 +219,26 @@ def test_train_command_errors_name_the_problem(tmp_path):
     register_plugin(mod, name="toy_plugin")
     with pytest.raises(ConfigError, match="'toy' cannot be trained"):
         train_cmd.main(["method=toy"])
+
+
+def test_the_training_folder_is_out_dir_or_hydras_never_a_fixed_one(tmp_path, monkeypatch):
+    """One resolution for every learned method: a second training never resumes the first by accident."""
+    from livepose.core.training import training_out_dir
+
+    assert training_out_dir({"out_dir": str(tmp_path / "x")}, "neuralrecon") == tmp_path / "x"
+    monkeypatch.chdir(tmp_path)
+    a = training_out_dir({"out_dir": None}, "neuralrecon")
+    b = training_out_dir({}, "neuralrecon")
+    assert a != b and a.parent == b.parent == __import__("pathlib").Path("outputs/train") and a.name.endswith("_neuralrecon")
+
+
+def test_every_learned_plugin_resolves_its_folder_through_the_core():
+    import inspect
+
+    import livepose.plugins.atlas.train as atlas
+    import livepose.plugins.deepvideomvs.train as dvmvs
+    import livepose.plugins.neuralrecon.train as nr
+
+    for module in (atlas, dvmvs, nr):
+        src = inspect.getsource(module)
+        assert "training_out_dir(cfg" in src and "outputs/train" not in src, module.__name__

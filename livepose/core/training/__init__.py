@@ -15,6 +15,8 @@ from livepose.core.training.harness import (
     load_final_weights,
     recalibrate_batchnorm,
     seed_everything,
+    training_out_dir,
 )
 
-__all__ = ["FitConfig", "FitResult", "batchnorm_recalibration", "fit", "load_final_weights", "recalibrate_batchnorm", "seed_everything"]
+__all__ = ["FitConfig", "FitResult", "batchnorm_recalibration", "fit", "load_final_weights", "recalibrate_batchnorm", "seed_everything",
+           "training_out_dir"]

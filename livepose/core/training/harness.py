@@ -141,6 +141,30 @@ class FitResult:
     resumed_from: int = 0
 
 
+def training_out_dir(cfg: Any, method: str) -> Path:
+    """Where ``livepose train`` writes: ``cfg.out_dir`` when given, else Hydra's run folder.
+
+    WHY one function: each learned method resolved it on its own and they drifted (one
+    ignored Hydra's run folder for a fixed ``outputs/train/<method>``, so with ``resume:
+    true`` a second training silently resumed the first). Outside ``@hydra.main`` (a
+    composed config in a script or test) a new timestamped folder is used, never a fixed one.
+    """
+    from livepose.core.config import get
+
+    out = get(cfg, "out_dir")
+    if out:
+        return Path(str(out))
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # HydraConfig not set: not under @hydra.main
+        import datetime
+
+        stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
+        return Path("outputs") / "train" / f"{stamp}_{method}"
+
+
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed torch, numpy's legacy global and ``random``; return a fresh numpy Generator."""
     torch.manual_seed(seed)

@@ -262,18 +262,6 @@ def _merged_params(cfg: Mapping[str, Any]) -> dict[str, Any]:
     return params
 
 
-def _out_dir(cfg: Mapping[str, Any]) -> Path:
-    out = get(cfg, "out_dir")
-    if out:
-        return Path(str(out))
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return Path(HydraConfig.get().runtime.output_dir)
-    except Exception:  # noqa: BLE001 - not under @hydra.main (compose() in tests)
-        return Path("outputs/train/atlas")
-
-
 def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """Train Atlas with the shared harness; writes ``out_dir/final.pt`` and returns figures.
 
@@ -284,7 +272,7 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     import shutil
 
     from livepose.core.datasets import open_dataset
-    from livepose.core.training import fit
+    from livepose.core.training import fit, training_out_dir
     from livepose.core.training.data import scene_configs
 
     params = _merged_params(cfg)
@@ -328,7 +316,7 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
     meta = {"model": model_cfg.to_dict(), "train": params, "prep_seconds": prep_s,
             "train_scenes": [s.name for s in scenes], "val_scenes": [s.name for s in val_scenes]}
-    out_dir = _out_dir(cfg)
+    out_dir = training_out_dir(cfg, "atlas")
     result = fit(net, make_batches, sample_loss, optim, out_dir, validate=validate, meta=meta,
                  resume=bool(get(cfg, "resume", True)))
     export = get(cfg, "export")

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 
 from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError
-from livepose.core.training import fit
+from livepose.core.training import fit, training_out_dir
 from livepose.core.training.data import SceneCache, open_scenes, scene_configs
 from livepose.core.training.metrics import depth_errors, mean_depth_errors
 
@@ -248,7 +248,7 @@ def train(cfg: Any) -> dict[str, Any]:
     val_scenes = open_scenes(scene_configs(get(data, "val_scenes")), size, 1, get(data, "val_max_frames", None))
     n_meas = int(tcfg.get("n_measurement_frames", 2))
     kf = float(tcfg.get("keyframe_pose_distance", 0.1))
-    out_dir = Path(str(get(cfg, "out_dir", None) or _hydra_run_dir()))
+    out_dir = training_out_dir(cfg, "deepvideomvs")
     last_eval: dict[str, Any] = {}
 
     def validate(model: FusionNet) -> dict[str, float]:
@@ -268,12 +268,3 @@ def train(cfg: Any) -> dict[str, Any]:
         save_checkpoint(net, Path(str(export)), size, meta={**meta, **figures}, half=True)
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": round(result.seconds, 1),
             "weights": str(result.weights), "exported_to": str(export) if export else None, "depth_metrics": last_eval}
-
-
-def _hydra_run_dir() -> str:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return HydraConfig.get().runtime.output_dir
-    except Exception:  # noqa: BLE001 - not under @hydra.main
-        return "outputs/train/deepvideomvs"

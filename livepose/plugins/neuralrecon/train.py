@@ -289,7 +289,7 @@ def export_weights(final: str | Path, dest: str | Path) -> Path:
 
 def train(cfg: Any) -> dict:
     """Train from the composed ``train`` config; write final.pt (and ``export``); return figures."""
-    from livepose.core.training import fit
+    from livepose.core.training import fit, training_out_dir
     from livepose.core.training.data import scene_configs
 
     method = to_plain(get(cfg, "method")) or {}
@@ -339,7 +339,7 @@ def train(cfg: Any) -> dict:
     def validate(m: NeuralRecon) -> dict:
         return validate_episodes(m, val_scenes, exact)
 
-    out_dir = get(cfg, "out_dir") or "outputs/train/neuralrecon"
+    out_dir = training_out_dir(cfg, "neuralrecon")
     counts = {"train_scenes": len(scenes), "update_episodes": sum(len(s.updates) for s in scenes),
               "integrations": sum(len(s.integrations) for s in scenes)}
     meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon",
