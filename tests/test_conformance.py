@@ -307,3 +307,17 @@ def test_run_help_lists_the_installed_methods_with_their_fields(typed_plugin, ca
     assert "voxel_size (0.04): metres: TSDF voxel edge" in out  # rgbd's typed field with its doc
     assert "voxel_size (0.08): metres" in out and "exact_site_removal (False)" in out  # a plugin's, a yaml's
     assert "Powered by Hydra" in out or "override" in out.lower()  # Hydra's own help follows
+
+
+def test_shell_completion_of_livepose_run(monkeypatch, capsys):
+    """``eval "$(livepose run -sc install=bash)"``: the script calls ``livepose -sc query=bash`` with COMP_LINE."""
+    from livepose.core import cli
+
+    rc = cli.main(["run", "-sc", "install=bash"])
+    assert rc == 0
+    assert capsys.readouterr().out.rstrip().endswith("-F hydra_bash_completion livepose")
+    for line, expected in (("livepose run strat", "strategy="), ("livepose run method=rgbd method.vox", "method.voxel_size="),
+                           ("livepose r", "run"), ("livepose train method=atl", "method=atlas")):
+        monkeypatch.setenv("COMP_LINE", line)
+        assert cli.main(["-sc", "query=bash"]) == 0
+        assert expected in capsys.readouterr().out.split(), line

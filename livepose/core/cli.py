@@ -44,6 +44,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
         print(f"livepose {__version__}")
         return 0
+    if args[0] in ("-sc", "--shell-completion"):
+        return _shell_completion(args)
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"livepose: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
@@ -68,6 +70,38 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"livepose {name}: interrupted", file=sys.stderr)
         return 130
     return int(rc or 0)
+
+
+#: subcommands whose arguments are Hydra overrides (Hydra's shell completion answers for them)
+HYDRA_COMMANDS = ("run", "train")
+
+
+def _shell_completion(args: list[str]) -> int:
+    """``livepose -sc query=bash``: what Hydra's completion script asks (the script calls the program,
+    ``livepose``, with the line typed so far in COMP_LINE); answered by the subcommand's Hydra app.
+
+    ``livepose run -sc install=bash`` prints the script (``eval "$(livepose run -sc install=bash)"``).
+    """
+    import os
+
+    line = os.environ.get("COMP_LINE", "")
+    words = line.split()
+    typing_command = len(words) < 2 or (len(words) == 2 and not line.endswith(" "))
+    if typing_command:  # the subcommand itself
+        prefix = words[1] if len(words) == 2 else ""
+        print(" ".join(c for c in COMMANDS if c.startswith(prefix)))
+        return 0
+    if words[1] not in HYDRA_COMMANDS:  # argparse subcommands: no completion of their options
+        return 0
+    # drop the subcommand, so that Hydra sees "livepose <overrides so far>" as for any Hydra app
+    head = line.index(words[1], len(words[0]))
+    os.environ["COMP_LINE"] = words[0] + line[head + len(words[1]):]
+    module = importlib.import_module(COMMANDS[words[1]][0])
+    try:
+        module.main(args[:2])
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
 
 
 def _quiet_stdout() -> None:

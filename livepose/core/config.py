@@ -93,6 +93,8 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
     from livepose.core.errors import ConfigError, OutputError
 
     _register_typed_configs()
+    if any(a in ("-sc", "--shell-completion") for a in argv):
+        prog = prog.split()[0]  # the completion script is registered for, and calls, the program itself
     old_argv, old_full = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
     sys.argv = [prog, *argv]
     os.environ["HYDRA_FULL_ERROR"] = "1"

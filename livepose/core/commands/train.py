@@ -45,7 +45,7 @@ def main(argv: list[str]) -> int:
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         return 0
-    if not any(a.startswith(("--cfg", "-c", "--info")) for a in argv):
+    if not any(a.startswith(("--cfg", "-c", "--info", "-sc", "--shell-completion")) for a in argv):
         check_trainable(_method_from_argv(argv))
     from livepose.core.config import hydra_app
 
