@@ -239,7 +239,7 @@ def test_unscored_checkpoints_are_counted_and_left_out_of_the_means():
     ("dataset.loops=0", r"dataset.loops: expected a finite number >= 0.1 and <= 10, got 0"),
     ("+posestream.sed=3", r"posestream=simulated: unknown key sed; valid keys: fps, params, preset, seed"),
     ("posestream.fps=0", r"posestream.fps: expected a finite number > 0 or null, got 0"),
-    ("method.voxel_size=inf", r"method=rgbd: voxel_size: expected a positive number of metres, got inf"),
+    ("method.voxel_size=inf", r"method.voxel_size: expected a finite number > 0, got inf"),
 ])
 def test_bad_run_settings_are_clear_errors_naming_the_key(tmp_path, override, message):
     import torch
