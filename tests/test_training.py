@@ -225,8 +225,11 @@ def test_the_training_folder_is_out_dir_or_hydras_never_a_fixed_one(tmp_path, mo
     """One resolution for every learned method: a second training never resumes the first by accident."""
     from livepose.core.training import training_out_dir
 
+    from hydra.core.hydra_config import HydraConfig
+
     assert training_out_dir({"out_dir": str(tmp_path / "x")}, "neuralrecon") == tmp_path / "x"
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(HydraConfig.instance(), "cfg", None)  # no @hydra.main in this process (or a stale one)
     a = training_out_dir({"out_dir": None}, "neuralrecon")
     b = training_out_dir({}, "neuralrecon")
     assert a != b and a.parent == b.parent == __import__("pathlib").Path("outputs/train") and a.name.endswith("_neuralrecon")

@@ -154,15 +154,18 @@ def training_out_dir(cfg: Any, method: str) -> Path:
     out = get(cfg, "out_dir")
     if out:
         return Path(str(out))
-    try:
-        from hydra.core.hydra_config import HydraConfig
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf.errors import OmegaConfBaseException
 
-        return Path(HydraConfig.get().runtime.output_dir)
-    except ValueError:  # HydraConfig not set: not under @hydra.main
-        import datetime
+    if HydraConfig.initialized():
+        try:
+            return Path(HydraConfig.get().runtime.output_dir)
+        except OmegaConfBaseException:  # a Hydra config without a run folder (compose())
+            pass
+    import datetime
 
-        stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
-        return Path("outputs") / "train" / f"{stamp}_{method}"
+    stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
+    return Path("outputs") / "train" / f"{stamp}_{method}"
 
 
 def seed_everything(seed: int) -> np.random.Generator:
