@@ -1,4 +1,4 @@
-"""Hydra's own way for livepose plugins' config folders to join the search path.
+"""Hydra's own way for livepose plugins' config folders (and typed method configs) to reach Hydra.
 
 WHY: appending ``hydra.searchpath=[...]`` to the user's arguments broke ``livepose run
 key=val --cfg job`` (an override after ``--cfg``'s value) and overrode a user's own
@@ -19,14 +19,17 @@ LIVEPOSE_CONFIGS = "livepose.configs"
 
 
 class LiveposeSearchPathPlugin(SearchPathPlugin):
-    """Appends every folder a livepose plugin returns from ``register_config_dirs``."""
+    """Appends every folder a livepose plugin returns from ``register_config_dirs`` and stores the
+    methods' config dataclasses in Hydra's ConfigStore, whichever API composes livepose's configs."""
 
     def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
         paths = [(e.provider, e.path) for e in search_path.get_path()]
         if not any(path == LIVEPOSE_CONFIGS or path == f"pkg://{LIVEPOSE_CONFIGS}" for _, path in paths):
             return
+        from livepose.core.method_config import register_method_configs
         from livepose.core.plugins import config_dirs
 
+        register_method_configs()  # typed method configs (MethodSpec.config) as method/<name>, for any composition
         present = {path for _, path in paths}
         for entry in config_dirs():
             path, bare = _as_search_path(entry)
