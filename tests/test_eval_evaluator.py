@@ -161,3 +161,18 @@ def test_threads_and_batched_culling_do_not_change_a_score(scene):
     assert set_num_threads(None) >= 1  # the evaluator put the default back
     with pytest.raises(ConfigError, match="TSDF threads"):
         set_num_threads(0)
+
+
+def test_a_point_cloud_output_is_scored_untrimmed_and_said_so(scene, caplog):
+    """A method whose extract_mesh gives a trimesh.PointCloud cannot be rendered for trimming (issue 20)."""
+    ds, room = scene
+    cloud = trimesh.PointCloud(room.vertices)
+    ev = OnlineEvaluator({"stride": 2, "trim": True, "trim_scale": 0.5}, ds)
+    with caplog.at_level("WARNING", logger="livepose.eval"):
+        row = ev.checkpoint(5, cloud, ds.gt_poses[:6])
+        ev.checkpoint(11, cloud, ds.gt_poses[:12])
+    assert row["trim_skipped"] is True and row["fscore"] is not None and row["n_pred_points"] > 0
+    warnings = [r for r in caplog.records if "point cloud" in r.getMessage()]
+    assert len(warnings) == 1 and "scored untrimmed" in warnings[0].getMessage()  # said once, not per checkpoint
+    untrimmed = OnlineEvaluator({"stride": 2, "trim": False}, ds).checkpoint(5, cloud, ds.gt_poses[:6])
+    assert row["fscore"] == untrimmed["fscore"]  # exactly what trim=false would score

@@ -20,7 +20,8 @@ What is checked (each a :class:`MethodCheckError` when it fails):
 1. the method is registered as a :class:`~livepose.MethodSpec`, its node passes the
    key check (``method/<name>.yaml``), ``build()`` returns :class:`~livepose.MethodParts`
    whose integrator / de-integrator / reconstruction subclass the interfaces;
-2. integrating a bundle gives a mesh (``trimesh.Trimesh``) with vertices, and
+2. integrating a bundle gives a mesh (``trimesh.Trimesh``; a ``trimesh.PointCloud`` is
+   noted: the evaluation scores it without trimming) with vertices, and
    ``memory_bytes()`` an integer >= 0;
 3. ``state_dict()`` -> ``load_state_dict()`` into a new reconstruction gives the same mesh;
 4. ``deintegration="exact"``: integrating bundles A and B then de-integrating B gives A's
@@ -145,8 +146,8 @@ def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60
     mesh_a = scene.extract_mesh()
     if len(_vertices(mesh_a)) == 0:
         _fail(name, f"integrating {len(a_ids)} frames of the synthetic room gave an empty mesh")
-    if not hasattr(mesh_a, "faces"):
-        _fail(name, f"extract_mesh() returned {type(mesh_a).__name__}; livepose scores trimesh.Trimesh meshes")
+    if not hasattr(mesh_a, "faces"):  # a trimesh.PointCloud: scored, untrimmed (docs/evaluation.md)
+        report.passed.append(f"output is a point cloud ({type(mesh_a).__name__}): scored without trimming")
     memory = scene.memory_bytes()
     if not isinstance(memory, (int, np.integer)) or isinstance(memory, bool) or memory < 0:
         _fail(name, f"memory_bytes() returned {memory!r}, expected an integer >= 0")

@@ -8,6 +8,8 @@ timed apart from the reconstruction, so a run can report ``eval_s`` next to ``re
 
 from __future__ import annotations
 
+import logging
+
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -20,6 +22,8 @@ from livepose.core.evaluation.live_gt import LiveGroundTruth, selected_frames
 from livepose.core.evaluation.metrics import METRIC_KEYS, mesh_metrics
 from livepose.core.evaluation.trim import MeshTrimmer
 from livepose.core.tsdf import set_num_threads
+
+log = logging.getLogger("livepose.eval")
 
 __all__ = ["EvalConfig", "eval_config", "OnlineEvaluator"]
 
@@ -111,6 +115,7 @@ class OnlineEvaluator:
         self.rows: list[dict[str, Any]] = []
         self.elapsed_s = 0.0
         self.live_gt: Optional[LiveGroundTruth] = None
+        self._warned_points = False  # a point-cloud output was reported once
         self.trimmer: Optional[MeshTrimmer] = None
         if self.cfg.enabled:
             c = self.cfg
@@ -184,7 +189,12 @@ class OnlineEvaluator:
             self.rows.append(row)
             return row
         scored = pred_mesh
-        if self.trimmer is not None:
+        points_only = not hasattr(pred_mesh, "faces")  # a trimesh.PointCloud or an (N, 3) array
+        if points_only and self.trimmer is not None and not self._warned_points:
+            self._warned_points = True
+            log.warning("eval: the method's output at step %d is a point cloud, which cannot be rendered for "
+                        "trimming: its points are scored untrimmed (checkpoints.csv: trim_skipped)", t)
+        if self.trimmer is not None and not points_only:
             scaled = {}
             for i in views:
                 depth, K = self.live_gt.depth_and_intrinsics(i)
@@ -206,7 +216,9 @@ class OnlineEvaluator:
             n_views=len(views),
             **timing,
         )
-        if self.trimmer is not None:
+        if self.trimmer is not None and points_only:
+            row.update(trim_skipped=True)
+        elif self.trimmer is not None:
             tt = self.trimmer.last_timing
             row.update(
                 trim_cull_ms=tt["cull_ms"],
