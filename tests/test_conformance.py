@@ -117,9 +117,12 @@ def test_neuralrecon_conforms():
 
 
 @pytest.mark.slow
-def test_atlas_local_reprediction_is_caught_as_not_exact():
-    """Atlas's features are de-integrated exactly, but its default local re-prediction of the
-    changed blocks does not give back A's mesh (issue 21.6): the check sees that."""
+def test_atlas_is_exact_with_full_reprediction_and_the_check_sees_the_local_default_is_not():
+    """Atlas's features are de-integrated exactly; re-predicting every block (the original's
+    behaviour, method.reprediction=full) gives back A's mesh, the default local re-prediction of
+    the changed blocks does not (issue 21.6, docs/atlas.md): the check tells the two apart."""
+    report = check_method("atlas", overrides=["method.reprediction=full"], strategies=["deintegrate"])
+    assert "exact: integrate A, B then de-integrate B gives A" in report.passed
     with pytest.raises(MethodCheckError, match="atlas.*deintegration='exact', but integrating A and B then de-integrating B is not A"):
         check_method("atlas", strategies=["deintegrate"])
 
