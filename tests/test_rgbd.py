@@ -104,7 +104,7 @@ def test_bad_config_names_the_field(field, value):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("+method.voxel_sise=0.02", r"method=rgbd: unknown key voxel_sise; valid keys: block_size, color, max_depth"),
+    ("+method.voxel_sise=0.02", r"method=rgbd: unknown key voxel_sise; valid keys: block_size, carve_free_space, color, max_depth"),
     ("method.block_size=40", r"method.block_size: expected an integer >= 2 and <= 32, got 40"),
 ])
 def test_the_typed_config_refuses_bad_overrides_before_the_build(override, message, tmp_path):
