@@ -53,6 +53,18 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _point_block_key(cam_to_world, xc, yc, z, inv_vs, block_size):
+    """The packed key of the block holding camera point (xc, yc, z) in the world (nearest voxel)."""
+    key = 0
+    for a in range(3):
+        w = cam_to_world[a, 0] * xc + cam_to_world[a, 1] * yc + cam_to_world[a, 2] * z + cam_to_world[a, 3]
+        ijk = np.int64(np.floor(w * inv_vs + 0.5))
+        b = ijk // block_size  # floor division, also for negatives
+        key = (key << KEY_BITS) | (b + KEY_OFFSET)
+    return key
+
+
 @njit(cache=True, nogil=True)
 def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, max_depth, stride, n_samples):
     """Keys of the blocks that the truncation band of one depth map passes through.
@@ -89,15 +101,7 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
                 z = d - trunc + step * s
                 if z <= 0.0:
                     continue
-                xc = rx * z
-                yc = ry * z
-                key = 0
-                for a in range(3):
-                    w = cam_to_world[a, 0] * xc + cam_to_world[a, 1] * yc + cam_to_world[a, 2] * z + cam_to_world[a, 3]
-                    ijk = np.int64(np.floor(w * inv_vs + 0.5))
-                    b = ijk // block_size  # floor division, also for negatives
-                    key = (key << KEY_BITS) | (b + KEY_OFFSET)
-                out[base + s] = key
+                out[base + s] = _point_block_key(cam_to_world, rx * z, ry * z, z, inv_vs, block_size)
     return out
 
 
@@ -138,15 +142,7 @@ def carved_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, max
                 last = z <= 1e-4
                 if last:
                     z = 1e-4
-                xc = rx * z
-                yc = ry * z
-                key = 0
-                for a in range(3):
-                    w = cam_to_world[a, 0] * xc + cam_to_world[a, 1] * yc + cam_to_world[a, 2] * z + cam_to_world[a, 3]
-                    ijk = np.int64(np.floor(w * inv_vs + 0.5))
-                    b = ijk // block_size  # floor division, also for negatives
-                    key = (key << KEY_BITS) | (b + KEY_OFFSET)
-                out[base + s] = key
+                out[base + s] = _point_block_key(cam_to_world, rx * z, ry * z, z, inv_vs, block_size)
                 if last:
                     break
     return out
