@@ -1,6 +1,6 @@
 """Checkpoint files that cannot run code: arrays in safetensors, everything else as JSON.
 
-WHY: a pickle (``torch.save`` / ``torch.load(weights_only=False)``) runs whatever code
+WHY: a pickle (``torch.save`` / ``torch.load`` without ``weights_only``) runs whatever code
 the file names while it is read, so a session or training checkpoint handed over by
 someone else, or left in a shared run folder, could run code before any error shows.
 A state file here is one safetensors file: every numpy array and torch tensor of the
