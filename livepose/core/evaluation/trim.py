@@ -411,10 +411,37 @@ class MeshTrimmer:
         t0 = time.perf_counter()
         if self._volume is None:
             self._volume = self._new_volume()
-        vol, fused = self._volume, self._fused
-        # views that must be rendered again: new ones, moved ones, and those whose
-        # frustum meets a triangle that appeared or disappeared since the last update
         keys_now = triangle_keys(mesh)
+        keys, pixels = self._plan_renders(mesh, views, keys_now)
+        c0 = time.perf_counter()
+        render_s, fuse_s, n_refused = self._render_and_refuse(mesh, views, keys, pixels)
+        self._last_input, self._last_keys = mesh, keys_now
+        f0 = time.perf_counter()
+        n_refused += self._drop_views_not_in(views)
+        fuse_s += time.perf_counter() - f0
+        m0 = time.perf_counter()
+        if n_refused or self._mesh is None:
+            self._mesh = self._volume.extract_mesh()
+        self.last_timing = {
+            "cull_ms": 1000 * (c0 - t0),
+            "render_ms": 1000 * render_s,
+            "fuse_ms": 1000 * fuse_s,
+            "mesh_ms": 1000 * (time.perf_counter() - m0),
+            "total_ms": 1000 * (time.perf_counter() - t0),
+            "n_rendered": len(keys),
+            "n_refused": n_refused,
+        }
+        return self._mesh
+
+    def _plan_renders(self, mesh: Any, views: dict[int, Camera], keys_now: np.ndarray
+                      ) -> tuple[list[int], list[Optional[np.ndarray]]]:
+        """The views to render again, in frame order, each with the pixels to cast (None: all of them).
+
+        New and moved views are rendered whole; a view whose camera is unchanged casts only
+        the rays that may meet a triangle that appeared or disappeared since the last call
+        (:func:`cull_views`), and none at all when no such ray exists.
+        """
+        fused = self._fused
         boxes = None
         if self._last_input is not None:
             boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now)
@@ -427,16 +454,23 @@ class MeshTrimmer:
                 pixels.append(None)
             else:
                 same.append(k)
-        # same camera: only the rays that may meet a changed triangle are cast again
         if same:
             for k, pix in zip(same, cull_views([views[k] for k in same], boxes, self.max_depth)):
                 if pix is None or len(pix):
                     keys.append(k)
                     pixels.append(pix)
         order = sorted(range(len(keys)), key=keys.__getitem__)  # frame order, as before
-        keys, pixels = [keys[i] for i in order], [pixels[i] for i in order]
+        return [keys[i] for i in order], [pixels[i] for i in order]
+
+    def _render_and_refuse(self, mesh: Any, views: dict[int, Camera], keys: list[int],
+                           pixels: list[Optional[np.ndarray]]) -> tuple[float, float, int]:
+        """Render the planned views and re-fuse those whose depth changed; (render s, fuse s, views re-fused).
+
+        A changed view is de-integrated with its old depth and pose and integrated with the
+        new (``replace_depth`` when only the depth changed: the same sums, fewer blocks re-meshed).
+        """
+        vol, fused = self._volume, self._fused
         cams = [views[k] for k in keys]
-        c0 = time.perf_counter()
         render_s = fuse_s = 0.0
         n_refused = 0
         depths = iter_depths(mesh, cams, self.batch_rays, pixels)
@@ -461,27 +495,16 @@ class MeshTrimmer:
             fused[key] = (np.array(K, dtype=np.float64), np.array(P, dtype=np.float64), depth)
             n_refused += 1
             fuse_s += time.perf_counter() - r1
-        self._last_input, self._last_keys = mesh, keys_now
-        f0 = time.perf_counter()
-        for key in [k for k in fused if k not in views]:
-            K, P, depth = fused.pop(key)
+        return render_s, fuse_s, n_refused
+
+    def _drop_views_not_in(self, views: dict[int, Camera]) -> int:
+        """De-integrate every fused view that left ``views``; returns how many."""
+        gone = [k for k in self._fused if k not in views]
+        for key in gone:
+            K, P, depth = self._fused.pop(key)
             if depth.any():
-                vol.deintegrate(depth, K, P)
-            n_refused += 1
-        fuse_s += time.perf_counter() - f0
-        m0 = time.perf_counter()
-        if n_refused or self._mesh is None:
-            self._mesh = vol.extract_mesh()
-        self.last_timing = {
-            "cull_ms": 1000 * (c0 - t0),
-            "render_ms": 1000 * render_s,
-            "fuse_ms": 1000 * fuse_s,
-            "mesh_ms": 1000 * (time.perf_counter() - m0),
-            "total_ms": 1000 * (time.perf_counter() - t0),
-            "n_rendered": len(keys),
-            "n_refused": n_refused,
-        }
-        return self._mesh
+                self._volume.deintegrate(depth, K, P)
+        return len(gone)
 
     def reset(self) -> None:
         """Forget the incremental volume; the next :meth:`update` fuses every view."""
