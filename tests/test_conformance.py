@@ -316,9 +316,9 @@ def test_shell_completion_of_livepose_run(monkeypatch, capsys):
     """``eval "$(livepose run -sc install=bash)"``: the script calls ``livepose -sc query=bash`` with COMP_LINE."""
     from livepose.core import cli
 
-    rc = cli.main(["run", "-sc", "install=bash"])
-    assert rc == 0
-    assert capsys.readouterr().out.rstrip().endswith("-F hydra_bash_completion livepose")
+    for argv in (["run", "-sc", "install=bash"], ["-sc", "install=bash"]):  # the same script either way
+        assert cli.main(argv) == 0
+        assert capsys.readouterr().out.rstrip().endswith("-F hydra_bash_completion livepose")
     for line, expected in (("livepose run strat", "strategy="), ("livepose run method=rgbd method.vox", "method.voxel_size="),
                            ("livepose r", "run"), ("livepose train method=atl", "method=atlas")):
         monkeypatch.setenv("COMP_LINE", line)

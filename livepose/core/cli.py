@@ -84,6 +84,8 @@ def _shell_completion(args: list[str]) -> int:
     """
     import os
 
+    if len(args) > 1 and not args[1].startswith("query="):  # install=bash / uninstall=bash: the script, for the program
+        return _run_completion("run", args[:2])
     line = os.environ.get("COMP_LINE", "")
     words = line.split()
     typing_command = len(words) < 2 or (len(words) == 2 and not line.endswith(" "))
@@ -96,9 +98,14 @@ def _shell_completion(args: list[str]) -> int:
     # drop the subcommand, so that Hydra sees "livepose <overrides so far>" as for any Hydra app
     head = line.index(words[1], len(words[0]))
     os.environ["COMP_LINE"] = words[0] + line[head + len(words[1]):]
-    module = importlib.import_module(COMMANDS[words[1]][0])
+    return _run_completion(words[1], args[:2])
+
+
+def _run_completion(command: str, args: list[str]) -> int:
+    """Hydra's ``-sc`` answered by ``command``'s Hydra app (its exit is Hydra's)."""
+    module = importlib.import_module(COMMANDS[command][0])
     try:
-        module.main(args[:2])
+        module.main(args)
     except SystemExit as exc:
         return int(exc.code or 0)
     return 0
