@@ -76,3 +76,39 @@ def test_registry_hooks_run_once_through_pluggy_and_are_traced(monkeypatch, caps
         assert "counted" not in plugins.registry("method")  # the cache follows (un)registration
     finally:
         plugins.reset_plugin_manager()
+
+
+def test_a_plugins_run_callbacks_watch_a_run_and_bad_ones_are_refused(tmp_path):
+    from livepose import RunCallback
+    from livepose.core.config import compose
+    from livepose.core.errors import PluginError
+    from livepose.core.runner import run_online
+
+    seen = []
+
+    class Watch(RunCallback):
+        def on_checkpoint(self, ctx, t, row):
+            seen.append((ctx.method, t, row["fscore"]))
+
+    class P:
+        @hookimpl
+        def run_callbacks(self, cfg):
+            return [Watch()] if cfg.method.name == "rgbd" else []
+
+    plugins.reset_plugin_manager()
+    try:
+        plugins.register_plugin(P(), name="watcher")
+        cfg = compose("run", ["max_frames=40", "dataset.height=60", "dataset.width=80", "eval.trim=false", "eval.stride=4"])
+        metrics = run_online(cfg, tmp_path / "run")
+        assert seen and len(seen) == metrics["n_checkpoints"] and all(m == "rgbd" for m, _, _ in seen)
+
+        class Bad:
+            @hookimpl
+            def run_callbacks(self, cfg):
+                return [object()]
+
+        plugins.register_plugin(Bad(), name="bad-watcher")
+        with pytest.raises(PluginError, match="plugin 'bad-watcher': run_callbacks returned object, expected livepose.RunCallback"):
+            run_online(cfg, tmp_path / "run2")
+    finally:
+        plugins.reset_plugin_manager()

@@ -9,6 +9,9 @@ with any of these methods (subclass :class:`RunCallback`, whose methods do nothi
 
     run_online(cfg, out_dir, callbacks=[Printer()])
 
+A plugin adds its own to every ``livepose run`` through the ``run_callbacks(cfg)`` hook
+(docs/plugin_hooks.md).
+
 Calls, in order: ``on_run_start(ctx)`` once the dataset, stream, method and evaluator
 are set up (and a resumed state is loaded), ``on_step(ctx, t, events)`` after every
 time step, ``on_checkpoint(ctx, t, row)`` after each scored (or unscored) checkpoint,

@@ -5,10 +5,10 @@ Plugins implement these with ``@livepose.hookimpl`` and are found through the
 ``pyproject.toml``), or listed in the ``LIVEPOSE_PLUGINS`` environment variable as
 importable module names (comma separated), which is handy for a local plugin.
 
-All hooks below are *discovery* hooks: they fire once, the first time the registry
-is consulted in a process (``livepose plugins``, the start of ``livepose run``), before
-any data is read or any frame is integrated. Every implementation's results are
-collected; none of them is ``firstresult``.
+The ``register_*`` hooks are *discovery* hooks: they fire once, the first time the
+registry is consulted in a process (``livepose plugins``, the start of ``livepose run``),
+before any data is read or any frame is integrated. ``run_callbacks`` fires once per run.
+Every implementation's results are collected; none of them is ``firstresult``.
 """
 
 from __future__ import annotations
@@ -18,6 +18,9 @@ from typing import TYPE_CHECKING
 import pluggy
 
 if TYPE_CHECKING:  # pragma: no cover
+    from typing import Any
+
+    from livepose.core.callbacks import RunCallback
     from livepose.core.specs import DatasetSpec, MethodSpec, PoseStreamSpec, StrategySpec
 
 hookspec = pluggy.HookspecMarker("livepose")
@@ -79,4 +82,23 @@ def register_config_dirs() -> "list[str]":
 
     Fires once per hydra command (``run``, ``train``, ``bench`` ...), before the
     config is composed.
+    """
+
+
+# ----------------------------------------------------------------------------- per run
+
+
+@hookspec
+def run_callbacks(cfg: "Any") -> "list[RunCallback]":
+    """Return run callbacks (``livepose.RunCallback`` objects) to watch this run, or ``[]``.
+
+    ``cfg`` is the composed run config: a plugin decides from it whether to watch (e.g. a
+    logger that only acts when its own ``+mylogger.enabled=true`` key is set). The callbacks
+    see every step, checkpoint and update as the viewer does (docs/architecture.md); what
+    they raise stops the run, so one that must never stop it catches its own errors.
+
+    :return: a list of RunCallback objects (may be empty).
+
+    Fires once per ``livepose run`` job, after the run folder is checked and before any
+    data is read; results are not cached (each run gets new callbacks).
     """

@@ -176,6 +176,24 @@ def get_strategy(name: str):
     return get("strategy", name)
 
 
+def plugin_run_callbacks(cfg: Any) -> list[Any]:
+    """The RunCallback objects every plugin's ``run_callbacks(cfg)`` returns (called per run, not cached)."""
+    from livepose.core.callbacks import RunCallback
+
+    pm = get_plugin_manager()
+    out: list[Any] = []
+    for impl in reversed(pm.hook.run_callbacks.get_hookimpls()):  # registration order
+        owner = _plugin_name(pm, impl.plugin)
+        others = [p for p in pm.get_plugins() if p is not impl.plugin]
+        for result in pm.subset_hook_caller("run_callbacks", remove_plugins=others)(cfg=cfg):
+            for cb in result or []:
+                if not isinstance(cb, RunCallback):
+                    raise PluginError(f"plugin {owner!r}: run_callbacks returned {type(cb).__name__}, "
+                                      "expected livepose.RunCallback objects")
+                out.append(cb)
+    return out
+
+
 def config_dirs() -> list[str]:
     """Hydra search-path entries contributed by plugins (``register_config_dirs``), hooks run once."""
     dirs: list[str] = []

@@ -592,6 +592,7 @@ def run_online(
     _check_nodes(cfg)
     state = folder.precheck(settings, resume_path)
     viewers = make_viewer(get(cfg, "viewer"))  # viewer=none: [] (rerun is not imported)
+    viewers += plugins.plugin_run_callbacks(cfg)  # the run_callbacks hook: plugins' own watchers
     saved = _read_run_checkpoint(resume_path) if resume_path is not None else None
     _seed_everything(settings.seed)
     setup = _setup(cfg, settings)
