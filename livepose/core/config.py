@@ -1,6 +1,6 @@
 """Hydra glue: compose livepose's configs from any subcommand.
 
-Plugins' config folders (``register_config_dirs``) join Hydra's search path through the
+Plugins' config folders (``register_config_dirs``) and typed method configs reach Hydra through the
 search-path plugin ``hydra_plugins/livepose_searchpath`` (Hydra's own mechanism), never as
 extra command-line overrides.
 """
@@ -44,13 +44,6 @@ if not OmegaConf.has_resolver("livepose_scene"):
     OmegaConf.register_new_resolver("livepose_scene", scene_label)
 
 
-def _register_typed_configs() -> None:
-    """Methods' config dataclasses into Hydra's ConfigStore (``method/<name>``), before any composition."""
-    from livepose.core.method_config import register_method_configs
-
-    register_method_configs()
-
-
 def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConfig:
     """Compose ``config_name`` with hydra overrides, outside of ``@hydra.main``.
 
@@ -66,7 +59,6 @@ def compose(config_name: str = "run", overrides: Sequence[str] = ()) -> DictConf
     from livepose.core.errors import ConfigError
 
     GlobalHydra.instance().clear()
-    _register_typed_configs()
     try:
         with initialize_config_module(config_module=CONFIG_MODULE, version_base=VERSION_BASE):
             cfg = hydra_compose(config_name=config_name, overrides=list(overrides), return_hydra_config=False)
@@ -92,7 +84,6 @@ def hydra_app(config_name: str, task: Callable[[DictConfig], Any], argv: Sequenc
 
     from livepose.core.errors import ConfigError, OutputError
 
-    _register_typed_configs()
     if any(a in ("-sc", "--shell-completion") for a in argv):
         prog = prog.split()[0]  # the completion script is registered for, and calls, the program itself
     old_argv, old_full = sys.argv, os.environ.get("HYDRA_FULL_ERROR")

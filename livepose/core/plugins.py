@@ -110,17 +110,21 @@ def _results_by_plugin(hook_name: str) -> list[tuple[str, Any]]:
     call and the result keeps its owner for messages. Later lookups use the cache.
     """
     key = f"hook:{hook_name}"
-    if key in _cache:
-        return _cache[key]
+    if key not in _cache:
+        _cache[key] = _call_each(hook_name)
+    return _cache[key]
+
+
+def _call_each(hook_name: str, **kwargs: Any) -> list[tuple[str, Any]]:
+    """Call every implementation of ``hook_name`` through pluggy (traced), one plugin at a time,
+    in registration order; ``(plugin name, result)`` pairs, so results keep their owner."""
     pm = get_plugin_manager()
-    hook = getattr(pm.hook, hook_name)
-    out = []
     plugins = pm.get_plugins()
-    for impl in reversed(hook.get_hookimpls()):  # registration order
+    out = []
+    for impl in reversed(getattr(pm.hook, hook_name).get_hookimpls()):  # registration order
         others = [p for p in plugins if p is not impl.plugin]
-        results = pm.subset_hook_caller(hook_name, remove_plugins=others)()
+        results = pm.subset_hook_caller(hook_name, remove_plugins=others)(**kwargs)
         out.append((_plugin_name(pm, impl.plugin), results[0] if results else None))
-    _cache[key] = out
     return out
 
 
@@ -180,17 +184,13 @@ def plugin_run_callbacks(cfg: Any) -> list[Any]:
     """The RunCallback objects every plugin's ``run_callbacks(cfg)`` returns (called per run, not cached)."""
     from livepose.core.callbacks import RunCallback
 
-    pm = get_plugin_manager()
     out: list[Any] = []
-    for impl in reversed(pm.hook.run_callbacks.get_hookimpls()):  # registration order
-        owner = _plugin_name(pm, impl.plugin)
-        others = [p for p in pm.get_plugins() if p is not impl.plugin]
-        for result in pm.subset_hook_caller("run_callbacks", remove_plugins=others)(cfg=cfg):
-            for cb in result or []:
-                if not isinstance(cb, RunCallback):
-                    raise PluginError(f"plugin {owner!r}: run_callbacks returned {type(cb).__name__}, "
-                                      "expected livepose.RunCallback objects")
-                out.append(cb)
+    for owner, result in _call_each("run_callbacks", cfg=cfg):
+        for cb in result or []:
+            if not isinstance(cb, RunCallback):
+                raise PluginError(f"plugin {owner!r}: run_callbacks returned {type(cb).__name__}, "
+                                  "expected livepose.RunCallback objects")
+            out.append(cb)
     return out
 
 

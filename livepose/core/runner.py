@@ -591,8 +591,8 @@ def run_online(
     resume_path = _resume_path(settings.resume) if settings.resume else None  # fail before any data is read
     _check_nodes(cfg)
     state = folder.precheck(settings, resume_path)
-    viewers = make_viewer(get(cfg, "viewer"))  # viewer=none: [] (rerun is not imported)
-    viewers += plugins.plugin_run_callbacks(cfg)  # the run_callbacks hook: plugins' own watchers
+    # viewer=none: no viewer (rerun is not imported); then the plugins' own (the run_callbacks hook)
+    watchers = [*make_viewer(get(cfg, "viewer")), *plugins.plugin_run_callbacks(cfg)]
     saved = _read_run_checkpoint(resume_path) if resume_path is not None else None
     _seed_everything(settings.seed)
     setup = _setup(cfg, settings)
@@ -620,7 +620,7 @@ def run_online(
                      method=setup.method_name, strategy=setup.strategy.name, n_frames=setup.n, start_t=start_t,
                      fingerprint=setup.fingerprint, rows=runlog.rows)
     outputs = [CheckpointMeshes(work / MESH_SEQUENCE_DIR)] if settings.save_meshes == "checkpoints" else []
-    hooks = [*callbacks, *outputs, *viewers, *([StepFunction(on_step)] if on_step is not None else [])]
+    hooks = [*callbacks, *outputs, *watchers, *([StepFunction(on_step)] if on_step is not None else [])]
     track_changes = any(not isinstance(h, StepFunction) for h in hooks)  # BundleChange poses cost a little per step
     for hook in hooks:
         _call(hook, "on_run_start", ctx)

@@ -234,6 +234,18 @@ def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes:
     return bool((~_boxes_outside_view(K, pose, hw, lo, hi, max_depth)[0]).any())
 
 
+def _pixel_rects(K: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, h: int, w: int):
+    """Per box, the pixel rectangle (cu0, cu1, cv0, cv1; inclusive, 1 px margin, clipped) its (B, 8)
+    camera-space corners project to (all corners in front of the camera)."""
+    u = K[0, 0] * x / z + K[0, 2]
+    v = K[1, 1] * y / z + K[1, 2]
+    cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
+    cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
+    cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
+    cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
+    return cu0, cu1, cv0, cv1
+
+
 def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> Optional[np.ndarray]:
     """Flat indices of the pixels whose ray may meet one of ``boxes`` ((N, 2, 3) min/max), or None.
 
@@ -254,12 +266,7 @@ def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], bo
     x, y, z = x[seen], y[seen], z[seen]
     if (z <= 1e-6).any():
         return None
-    u = K[0, 0] * x / z + K[0, 2]
-    v = K[1, 1] * y / z + K[1, 2]
-    cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
-    cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
-    cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
-    cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
+    cu0, cu1, cv0, cv1 = _pixel_rects(K, x, y, z, h, w)
     # union of the rectangles: +1/-1 at their corners, then a 2D prefix sum
     marks = np.zeros((h + 1, w + 1), dtype=np.int64)
     np.add.at(marks, (cv0, cu0), 1)
@@ -319,12 +326,7 @@ def cull_views(cameras: Sequence[Camera], boxes: np.ndarray, max_depth: float) -
             chunk = rect_views[start : start + per_chunk]
             vi, bi = np.nonzero(seen[chunk])  # (view, box) pairs
             xs, ys, zs = x[chunk][vi, bi], y[chunk][vi, bi], z[chunk][vi, bi]  # (P, 8)
-            u = K[0, 0] * xs / zs + K[0, 2]
-            v = K[1, 1] * ys / zs + K[1, 2]
-            cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
-            cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
-            cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
-            cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
+            cu0, cu1, cv0, cv1 = _pixel_rects(K, xs, ys, zs, h, w)
             # union of each view's rectangles: +1/-1 at their corners, then a 2D prefix sum
             marks = np.zeros((len(chunk), h + 1, w + 1), dtype=np.int32)
             np.add.at(marks, (vi, cv0, cu0), 1)
