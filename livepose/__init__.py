@@ -3,7 +3,8 @@
 Public API for plugin authors and scripts: ``hookimpl`` and the method contract
 (imported at once); ``TSDFVolume`` (the exact integer TSDF engine), ``OnlineSession``
 (the scheduler), ``RunCallback`` / ``RunContext`` / ``BundleChange`` (the per-step
-callbacks of ``livepose run``) and ``run_online`` are imported on first use, so
+callbacks of ``livepose run``), ``run_online`` and ``TrainRecipe`` / ``TrainContext`` /
+``load_final_weights`` (core-owned training of a learned method) are imported on first use, so
 ``import livepose`` stays light; ``livepose.testing.check_method`` is the conformance check.
 """
 
@@ -29,6 +30,9 @@ _LAZY = {
     "RunContext": ("livepose.core.callbacks", "RunContext"),
     "BundleChange": ("livepose.core.callbacks", "BundleChange"),
     "run_online": ("livepose.core.runner", "run_online"),
+    "TrainRecipe": ("livepose.core.training.recipe", "TrainRecipe"),
+    "TrainContext": ("livepose.core.training.recipe", "TrainContext"),
+    "load_final_weights": ("livepose.core.training.recipe", "load_final_weights"),
 }
 
 

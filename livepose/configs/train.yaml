@@ -1,12 +1,13 @@
 # `livepose train method=<name> [overrides]`: train a learned method with the shared harness
-# (livepose/core/training, docs/training.md). The method's own training keys live in its
-# method config (method.train.*); the keys below are common to every learned method.
+# (livepose/core/training, docs/training.md): the core runs the method's TrainRecipe. The method's own
+# training keys live in its typed config (method.train.*); the keys below are common to every learned method.
 defaults:
   - _self_
   - method: ???                 # method=deepvideomvs | atlas | neuralrecon
   - override hydra/job_logging: livepose
 
-seed: 0
+seed: 0                         # seeds torch, numpy and random before the network is built
+device: cpu                     # cpu | cuda | cuda:N: where the network trains (data loading stays on the CPU)
 out_dir: null                   # run folder (checkpoint.pt, final.pt, history.jsonl); null = the hydra run dir
 resume: true                    # continue from out_dir/checkpoint.pt when it exists
 export: null                    # also copy final.pt here (e.g. the plugin's weights/ folder)
@@ -25,7 +26,8 @@ optim:                          # livepose.core.training.FitConfig
   max_minutes: 0                # stop (after a checkpoint) when this much wall time is used; 0 = no limit
   threads: 1                    # torch threads; the shared machines have 2 cores
   progress: true
-  bn_recalibration_batches: 0   # after the last step, re-estimate BatchNorm statistics over this many training batches
+  bn_recalibration_batches: null  # after the last step, re-estimate BatchNorm statistics over this many training
+                                # batches; null = the method's recipe default (neuralrecon 24, the others 0)
 
 data:
   stride: 1                     # use every stride-th frame of each scene

@@ -216,8 +216,13 @@ class MethodSpec:
         z_up: True when the method's networks assume a z-up world (3D priors learned on
             gravity-aligned rooms: Atlas); ``livepose run``'s default
             ``align_gravity=auto`` then rotates a scene whose up is off +z.
-        train: for learned methods, ``train(cfg)`` runs ``livepose train method=<name>``
-            with the whole composed train config; returns a dict of final figures.
+        recipe: for learned methods, a zero-argument factory (typically the class) of a
+            :class:`livepose.core.training.TrainRecipe`; ``livepose train method=<name>``
+            runs it through :func:`livepose.core.training.run_recipe`, which owns the run
+            folder, seeding, resume, threads, device, BatchNorm recalibration and export.
+        train: a training function of its own, ``train(cfg)`` on the whole composed train
+            config, returning a dict of figures (for a method whose training does not fit a
+            recipe; ``recipe`` wins when both are given).
         config: the method's options as a dataclass (fields with defaults and a doc each,
             :func:`livepose.core.validation.setting` for ranges; no ``name`` field).
             livepose registers it in Hydra's ConfigStore as ``method/<name>`` (and
@@ -235,6 +240,12 @@ class MethodSpec:
     z_up: bool = False
     train: Optional[Callable[[Mapping[str, Any]], Any]] = None
     config: Optional[type] = None
+    recipe: Optional[Callable[[], Any]] = None
+
+    @property
+    def trainable(self) -> bool:
+        """True when ``livepose train method=<name>`` can train it (a recipe or a train function)."""
+        return self.recipe is not None or self.train is not None
 
     def __post_init__(self) -> None:
         if self.config is not None:
@@ -245,6 +256,9 @@ class MethodSpec:
             if "name" in {f.name for f in dataclasses.fields(self.config)}:
                 raise ValueError(f"method {self.name!r}: config {self.config.__name__} must not have a 'name' field "
                                  "(livepose adds the registry name)")
+        if self.recipe is not None and not callable(self.recipe):
+            raise ValueError(f"method {self.name!r}: recipe must be a TrainRecipe class or a factory returning one, "
+                             f"got {self.recipe!r}")
         if not self.name or self.name != self.name.strip().lower() or " " in self.name:
             raise ValueError(f"method name must be a lower-case slug, got {self.name!r}")
         if self.deintegration not in ("exact", "learned", "none"):

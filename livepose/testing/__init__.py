@@ -32,8 +32,12 @@ What is checked (each a :class:`MethodCheckError` when it fails):
    ``deintegrate`` ends with the mesh of ``perfect_deintegrate`` (the same pose state
    rebuilt from scratch).
 
-Training is not exercised here: a learned method's ``train`` runs the whole ``livepose
-train`` config (its own tests cover two steps).
+6. a learned method (``MethodSpec.recipe``), when ``train_overrides`` is given or by
+   :func:`check_recipe` alone: its recipe trains for two steps on a tiny synthetic room
+   through the core runner (finite loss, ``final.pt`` readable by
+   :func:`livepose.load_final_weights`, a resumed run continues at step 2, not at 0), and
+   the method builds from the weights it wrote (``method.weights=final.pt``) and
+   reconstructs a bundle with them.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["check_method", "MethodCheckError", "MethodCheck", "meshes_equal"]
+__all__ = ["check_method", "check_recipe", "MethodCheckError", "MethodCheck", "meshes_equal", "TINY_TRAIN_DATA"]
 
 
 class MethodCheckError(AssertionError):
@@ -92,7 +96,8 @@ def _poses_with_drift(gt: np.ndarray, drift_m: float) -> np.ndarray:
 
 
 def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60, height: int = 60, width: int = 80,
-                 strategies: Optional[Sequence[str]] = None, tol: float = 1e-5) -> MethodCheck:
+                 strategies: Optional[Sequence[str]] = None, tol: float = 1e-5,
+                 train_overrides: Optional[Sequence[str]] = None) -> MethodCheck:
     """Drive method ``name`` through the contract on a tiny synthetic room (see the module docstring).
 
     Args:
@@ -101,6 +106,8 @@ def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60
         n_frames, height, width: the first frames of the synthetic room and their size (kept tiny).
         strategies: the strategies to run (default: every registered one the method supports).
         tol: metres, the vertex tolerance of the mesh comparisons.
+        train_overrides: for a method with a training recipe, also run :func:`check_recipe`
+            with these ``livepose train`` overrides (e.g. a tiny network); None = skip it.
     Returns:
         a :class:`MethodCheck` listing what passed.
     Raises:
@@ -217,4 +224,92 @@ def check_method(name: str, overrides: Sequence[str] = (), *, n_frames: int = 60
         if not ok:
             _fail(name, f"strategy=deintegrate does not end where perfect_deintegrate (the same poses rebuilt) does: {why}")
         report.passed.append("deintegrate ends with perfect_deintegrate's mesh")
+    if train_overrides is not None and spec.recipe is not None:
+        report.passed += check_recipe(name, train_overrides, run_overrides=overrides).passed
+    return report
+
+
+#: the tiny training data :func:`check_recipe` uses unless its overrides name other scenes
+TINY_TRAIN_DATA = (
+    "data.train_scenes=[{name:synthetic,seed:11,n_frames:60,height:48,width:64}]",
+    "data.val_scenes=[{name:synthetic,seed:101,n_frames:30,height:48,width:64}]",
+    "data.val_max_frames=30",
+)
+
+
+def check_recipe(name: str, overrides: Sequence[str] = (), *, run_overrides: Sequence[str] = (),
+                 out_dir: Optional[str] = None, steps: int = 2) -> MethodCheck:
+    """Train method ``name``'s recipe for ``steps`` steps and reconstruct with the weights it wrote.
+
+    Args:
+        name: a registered method with ``MethodSpec.recipe``.
+        overrides: ``livepose train`` overrides (a tiny network: ``method.train.model=...``);
+            :data:`TINY_TRAIN_DATA` comes first, so overrides may replace the scenes.
+        run_overrides: ``livepose run`` overrides for the reconstruction with the new weights.
+        out_dir: the training folder (default: a new temporary one, removed afterwards).
+        steps: optimiser steps of the first run (the resumed run adds one).
+    Raises:
+        MethodCheckError: naming the check that failed.
+    """
+    import math
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.errors import LiveposeError
+    from livepose.core.plugins import get_method
+    from livepose.core.training.recipe import load_final_weights
+
+    report = MethodCheck(name)
+    spec = get_method(name)
+    if spec.recipe is None:
+        _fail(name, "has no training recipe (MethodSpec.recipe)")
+    folder = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix=f"livepose-check-{name}-"))
+    try:
+        base = ["optim.progress=false", "optim.checkpoint_every=0", "optim.log_every=1", f"out_dir={folder / 'run'}",
+                *TINY_TRAIN_DATA, *overrides]
+        try:
+            first = train_method(spec, compose("train", [f"method={name}", *base, f"optim.steps={steps}"]))
+        except LiveposeError as exc:
+            _fail(name, f"training {steps} steps failed: {exc}")
+        if not isinstance(first, dict) or first.get("steps") != steps:
+            _fail(name, f"training {steps} steps reported steps={first.get('steps') if isinstance(first, dict) else first!r}")
+        if not math.isfinite(float(first.get("final_loss", math.nan))):
+            _fail(name, f"training gave a non-finite loss {first.get('final_loss')!r}")
+        weights = folder / "run" / "final.pt"
+        try:
+            blob = load_final_weights(weights)
+        except LiveposeError as exc:
+            _fail(name, f"the weights training wrote cannot be read back: {exc}")
+        if blob["meta"].get("steps") != steps:
+            _fail(name, f"final.pt records steps={blob['meta'].get('steps')!r}, expected {steps}")
+        report.passed.append(f"recipe trains {steps} steps (loss {first['final_loss']:.4g}) and writes final.pt")
+        second = train_method(spec, compose("train", [f"method={name}", *base, f"optim.steps={steps + 1}"]))
+        if second.get("resumed_from") != steps or second.get("steps") != steps + 1:
+            _fail(name, f"a second run into the same folder should resume at step {steps} and end at {steps + 1}, "
+                        f"got resumed_from={second.get('resumed_from')!r}, steps={second.get('steps')!r}")
+        report.passed.append(f"a second run resumes at step {steps}")
+
+        from livepose.core.datasets import open_dataset
+        from livepose.core.interfaces import Bundle
+        from livepose.core.method_config import build_method
+
+        cfg = compose("run", [f"method={name}", "dataset=synthetic", "dataset.n_frames=30", "dataset.height=48",
+                              "dataset.width=64", *run_overrides, f"method.weights={weights}"])
+        try:
+            parts = build_method(spec, cfg.method)
+        except LiveposeError as exc:
+            _fail(name, f"building it with the weights it trained (method.weights={weights}) failed: {exc}")
+        dataset = open_dataset(cfg.dataset)
+        ids = list(range(0, len(dataset), 3))[:9]
+        scene = parts.new_reconstruction()
+        parts.integrator.integrate(scene, Bundle(0, [dataset.frame(i) for i in ids],
+                                                 np.asarray(dataset.gt_poses, dtype=np.float64)[ids]))
+        scene.extract_mesh()
+        report.passed.append("builds from its own final.pt and reconstructs a bundle")
+    finally:
+        if out_dir is None:
+            shutil.rmtree(folder, ignore_errors=True)
     return report

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
+from livepose.core.training.recipe import load_final_weights
 
 __all__ = ["FitConfig", "FitResult", "fit", "batchnorm_recalibration", "recalibrate_batchnorm", "seed_everything", "load_final_weights", "load_checkpoint", "save_checkpoint", "CHECKPOINT_NAME", "FINAL_NAME"]
 
@@ -90,6 +91,8 @@ class FitConfig:
         if unknown:
             raise ConfigError(f"train.optim: unknown key(s) {unknown}; expected some of {sorted(known)}")
         out = cls()
+        if values.get("bn_recalibration_batches", 0) is None:  # null: the recipe's default (run_recipe fills it in)
+            values.pop("bn_recalibration_batches")
         for key, value in values.items():
             default = getattr(out, key)
             try:
@@ -222,21 +225,6 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
-def load_final_weights(path: Path) -> dict:
-    """Read a ``final.pt`` written by :func:`fit`: ``{"state_dict", "meta"}`` (weights_only safe)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataFormatError(f"{path}: weights file not found")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise DataFormatError(f"{path}: not a readable weights file ({exc})") from exc
-    if not isinstance(blob, dict) or "state_dict" not in blob:
-        raise DataFormatError(f"{path}: expected a dict with 'state_dict' (and 'meta'), got {type(blob).__name__}")
-    blob.setdefault("meta", {})
-    return blob
-
-
 def _batchnorms(model: torch.nn.Module) -> list[torch.nn.Module]:
     return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
 
@@ -290,6 +278,7 @@ def fit(
     meta: Optional[Mapping[str, Any]] = None,
     resume: bool = True,
     final_state: Optional[Callable[[torch.nn.Module], Mapping[str, torch.Tensor]]] = None,
+    recalibrate: Optional[Callable[[torch.nn.Module, int, np.random.Generator], Any]] = None,
 ) -> FitResult:
     """Train ``model`` and write ``out_dir/{checkpoint.pt, final.pt, history.jsonl}``.
 
@@ -305,6 +294,9 @@ def fit(
         parameters: what the optimiser updates (default all trainable parameters).
         meta: plain values stored in ``final.pt`` beside the weights (config, figures).
         final_state: what to store as the final ``state_dict`` (default ``model.state_dict()``).
+        recalibrate: ``recalibrate(model, n_batches, rng)`` re-estimates BatchNorm statistics
+            after the last step (default: :func:`recalibrate_batchnorm` over ``loss_fn`` on
+            training batches drawn from ``rng``).
 
     Returns:
         :class:`FitResult` with the last loss, the last validation metrics and the paths.
@@ -405,8 +397,12 @@ def fit(
             bar.close()
     if cfg.bn_recalibration_batches and step > resumed_from:
         # a separate generator: the training batches after a resume stay those of one long run
-        bn_batches = iter(make_batches("train", np.random.default_rng([cfg.seed, step])))
-        recalibrate_batchnorm(model, lambda: loss_fn(model, next(bn_batches)), cfg.bn_recalibration_batches)
+        bn_rng = np.random.default_rng([cfg.seed, step])
+        if recalibrate is not None:
+            recalibrate(model, cfg.bn_recalibration_batches, bn_rng)
+        else:
+            bn_batches = iter(make_batches("train", bn_rng))
+            recalibrate_batchnorm(model, lambda: loss_fn(model, next(bn_batches)), cfg.bn_recalibration_batches)
         log({"step": step, "bn_recalibration_batches": cfg.bn_recalibration_batches})
     checkpoint()
     metrics = run_validation()
