@@ -26,6 +26,7 @@ optim:                          # livepose.core.training.FitConfig
   max_minutes: 0                # stop (after a checkpoint) when this much wall time is used; 0 = no limit
   threads: 1                    # torch threads; the shared machines have 2 cores
   progress: true
+  amp: "off"                    # mixed precision: off | bf16 | fp16 (autocast on the device; fp16 on CUDA with a gradient scaler)
   bn_recalibration_batches: null  # after the last step, re-estimate BatchNorm statistics over this many training
                                 # batches; null = the method's recipe default (neuralrecon 24, the others 0)
 

@@ -63,6 +63,9 @@ class FitConfig:
             trained from scratch for a few thousand steps ends with running statistics
             still near their initial values, so eval mode computes other features than
             training did.
+        amp: mixed precision of the forward pass and loss: ``off``, ``bf16`` or ``fp16``
+            (torch autocast on the model's device; ``fp16`` on CUDA adds a gradient scaler;
+            the originals trained Atlas with fp16). Weights and optimiser stay float32.
     """
 
     steps: int = 100
@@ -81,6 +84,7 @@ class FitConfig:
     threads: int = 1
     progress: bool = True
     bn_recalibration_batches: int = 0
+    amp: str = "off"
 
     @classmethod
     def from_mapping(cls, values: Optional[Mapping[str, Any]]) -> "FitConfig":
@@ -107,6 +111,10 @@ class FitConfig:
             setattr(out, key, value)
         if out.steps < 0 or out.lr <= 0 or out.threads < 1:
             raise ConfigError(f"train.optim: need steps >= 0, lr > 0, threads >= 1 (got {out.steps}, {out.lr}, {out.threads})")
+        from livepose.core.device import AMP_MODES
+
+        if out.amp not in AMP_MODES:
+            raise ConfigError(f"train.optim.amp: expected one of {', '.join(AMP_MODES)}, got {out.amp!r}")
         if out.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.optim.lr_schedule: expected one of {list(LR_SCHEDULES)}, got {out.lr_schedule!r}")
         if out.bn_recalibration_batches < 0:
@@ -225,6 +233,13 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
+def _on_cpu(value: Any) -> Any:
+    """``value`` with its tensors (nested in dicts and lists) on the CPU: files never hold device tensors."""
+    from livepose.core.device import to_device
+
+    return to_device(value, "cpu")
+
+
 def _batchnorms(model: torch.nn.Module) -> list[torch.nn.Module]:
     return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
 
@@ -301,7 +316,10 @@ def fit(
     Returns:
         :class:`FitResult` with the last loss, the last validation metrics and the paths.
     """
+    from livepose.core.device import autocast, to_device
+
     cfg = cfg if isinstance(cfg, FitConfig) else FitConfig.from_mapping(cfg)
+    device = next((p.device for p in model.parameters()), torch.device("cpu"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -310,6 +328,7 @@ def fit(
     if not params:
         raise ConfigError("train: nothing to optimise (no trainable parameters)")
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler(device.type) if cfg.amp == "fp16" and device.type == "cuda" else None
     step = 0
     history_path = out / HISTORY_NAME
     ckpt_path = out / CHECKPOINT_NAME
@@ -319,6 +338,8 @@ def fit(
         try:
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
+            if scaler is not None and "grad_scaler" in ckpt:
+                scaler.load_state_dict(ckpt["grad_scaler"])
             step = resumed_from = int(ckpt["step"])
             _set_rng_state(rng, ckpt["rng"])
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
@@ -328,10 +349,11 @@ def fit(
         history_path.unlink()
 
     def checkpoint() -> None:
-        save_checkpoint(
-            {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "rng": _rng_state(rng)},
-            ckpt_path,
-        )
+        state = {"model": _on_cpu(model.state_dict()), "optimizer": _on_cpu(optimizer.state_dict()), "step": step,
+                 "rng": _rng_state(rng)}
+        if scaler is not None:
+            state["grad_scaler"] = scaler.state_dict()
+        save_checkpoint(state, ckpt_path)
 
     def log(record: dict) -> None:
         with history_path.open("a") as fh:
@@ -362,19 +384,27 @@ def fit(
     stopped_early = False
     try:
         while step < cfg.steps:
-            batch = next(batches)
-            result = loss_fn(model, batch)
+            batch = to_device(next(batches), device)
+            with autocast(device, cfg.amp):
+                result = loss_fn(model, batch)
             loss, extra = (result if isinstance(result, tuple) else (result, {}))
+            loss = loss.float()
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"train: loss became {float(loss.detach())} at step {step + 1}")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            (scaler.scale(loss) if scaler is not None else loss).backward()
             lr_now = cfg.lr_at(step)
             for group in optimizer.param_groups:
                 group["lr"] = lr_now
+            if scaler is not None:
+                scaler.unscale_(optimizer)
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            optimizer.step()
+            if scaler is not None:
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                optimizer.step()
             step += 1
             last_loss = float(loss.detach())
             window.append(last_loss)
@@ -402,12 +432,12 @@ def fit(
             recalibrate(model, cfg.bn_recalibration_batches, bn_rng)
         else:
             bn_batches = iter(make_batches("train", bn_rng))
-            recalibrate_batchnorm(model, lambda: loss_fn(model, next(bn_batches)), cfg.bn_recalibration_batches)
+            recalibrate_batchnorm(model, lambda: loss_fn(model, to_device(next(bn_batches), device)), cfg.bn_recalibration_batches)
         log({"step": step, "bn_recalibration_batches": cfg.bn_recalibration_batches})
     checkpoint()
     metrics = run_validation()
     final_path = out / FINAL_NAME
-    state = dict(final_state(model) if final_state is not None else model.state_dict())
+    state = _on_cpu(dict(final_state(model) if final_state is not None else model.state_dict()))
     _save_atomic(
         {"state_dict": state, "meta": {**dict(meta or {}), "steps": step, "final_loss": last_loss, "metrics": metrics,
                                        "stopped_early": stopped_early}},

@@ -84,10 +84,14 @@ class TrainRecipe(abc.ABC):
             size of a shipped file; :func:`load_final_weights` casts it back to float32).
         bn_recalibration_batches: BatchNorm recalibration batches after the last step when
             the config's ``optim.bn_recalibration_batches`` is ``null`` (0 = none).
+        devices: the device types the recipe's code runs on (``("cpu", "cuda")`` once its
+            loss and validation create their tensors on the model's device); ``device=cuda``
+            for a recipe without ``"cuda"`` is refused, naming the method, never run half on the CPU.
     """
 
     export_dtype: Literal["float32", "float16"] = "float32"
     bn_recalibration_batches: int = 0
+    devices: tuple[str, ...] = ("cpu",)
 
     @abc.abstractmethod
     def setup(self, ctx: TrainContext) -> torch.nn.Module:
@@ -119,10 +123,12 @@ class TrainRecipe(abc.ABC):
         The default runs :meth:`loss` on batches of :meth:`batches`; a method whose
         training batch is not a plain forward (an episode with a de-integration) overrides it.
         """
+        from livepose.core.device import to_device
         from livepose.core.training.harness import recalibrate_batchnorm
 
+        device = next((p.device for p in model.parameters()), torch.device("cpu"))
         source = iter(self.batches("train", rng))
-        return recalibrate_batchnorm(model, lambda: self.loss(model, next(source)), n_batches)
+        return recalibrate_batchnorm(model, lambda: self.loss(model, to_device(next(source), device)), n_batches)
 
     def finish(self, model: torch.nn.Module, out_dir: Path) -> dict[str, Any]:
         """After training: write any extra files to ``out_dir``; return figures for the result and the export's meta."""
@@ -159,6 +165,9 @@ def run_recipe(recipe: TrainRecipe, cfg: Any, method_config: Any, method: str) -
         raise ConfigError(f"method {method}: TrainRecipe.export_dtype must be one of {EXPORT_DTYPES}, got {recipe.export_dtype!r}")
     fit_cfg = FitConfig.from_mapping(_optim_settings(cfg, recipe))
     device = resolve_device(get(cfg, "device", "cpu"), "device")
+    if device.type not in recipe.devices:
+        raise ConfigError(f"device={get(cfg, 'device')}: method {method}'s training recipe runs on "
+                          f"{' or '.join(recipe.devices)} only (TrainRecipe.devices); use device=cpu")
     out_dir = training_out_dir(cfg, method)
     torch.set_num_threads(fit_cfg.threads)
     seed_everything(fit_cfg.seed)  # before setup: the network's initial weights follow the seed
