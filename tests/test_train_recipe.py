@@ -209,3 +209,57 @@ def test_livepose_train_runs_a_typed_methods_recipe_and_checks_its_keys(tmp_path
         train_cmd.main(args + ["method.train.width=0"])
     with pytest.raises(PluginError, match="does not subclass livepose.core.training.TrainRecipe"):
         train_cmd.main(["method=badrecipe", f"hydra.run.dir={tmp_path / 'bad'}"])
+
+
+# ----------------------------------------------------------------------------- scenes at scale
+
+
+def test_a_split_file_adds_its_scenes_to_the_training_scenes(tmp_path):
+    from omegaconf import OmegaConf
+
+    from livepose.core.training.data import expand_splits, split_scenes
+
+    for name in ("scene0000_00", "scene0001_00"):
+        (tmp_path / "scans" / name).mkdir(parents=True)
+    (tmp_path / "train.txt").write_text("# ScanNet train\nscene0000_00\n\nscene0001_00\n")
+    node = {"file": str(tmp_path / "train.txt"), "root": str(tmp_path / "scans"), "dataset": {"name": "scannet", "height": 240}}
+    scenes = split_scenes(node, "data.train_split")
+    assert scenes == [{"name": "scannet", "height": 240, "root": str(tmp_path / "scans" / n), "scene": n}
+                      for n in ("scene0000_00", "scene0001_00")]
+    cfg = OmegaConf.create({"data": {"train_scenes": [{"name": "synthetic", "seed": 1}], "train_split": node,
+                                     "val_scenes": [], "val_split": None}})
+    out = expand_splits(cfg)
+    assert [s["name"] for s in out.data.train_scenes] == ["synthetic", "scannet", "scannet"] and out.data.val_scenes == []
+    assert expand_splits(OmegaConf.create({"data": {"train_scenes": []}})).data.train_scenes == []
+    with pytest.raises(ConfigError, match="data.train_split: unknown key"):
+        split_scenes({**node, "folder": "x"}, "data.train_split")
+    with pytest.raises(ConfigError, match="needs file"):
+        split_scenes({"file": str(tmp_path / "train.txt")}, "data.train_split")
+    (tmp_path / "more.txt").write_text("scene0000_00\nscene0009_00\n")
+    with pytest.raises(ConfigError, match="1 of 2 scenes are not folders under"):
+        split_scenes({**node, "file": str(tmp_path / "more.txt")}, "data.train_split")
+    (tmp_path / "bad.txt").write_text("scene0000_00\n../../etc\n")
+    with pytest.raises(DataFormatError, match=r"bad.txt:2"):
+        split_scenes({**node, "file": str(tmp_path / "bad.txt")}, "data.train_split")
+
+
+def test_the_frame_budget_drops_old_frames_and_decodes_them_again_alike():
+    from livepose.core.datasets import open_dataset
+    from livepose.core.training.data import SceneCache, frame_budget
+
+    ds = open_dataset({"name": "synthetic", "seed": 3, "n_frames": 12, "height": 32, "width": 40})
+    keep_all = SceneCache(ds, (16, 20))
+    first = [keep_all.frame(i) for i in keep_all.valid_indices[:6]]
+    one_frame = first[0].image.nbytes + first[0].depth.nbytes
+    with frame_budget(2.5 * one_frame / 2**20) as budget:
+        bounded = SceneCache(ds, (16, 20))
+        again = [bounded.frame(i) for i in bounded.valid_indices[:6]]
+        assert len(bounded._cache) == 2 and budget.bytes <= 2.5 * one_frame
+        redo = bounded.frame(bounded.valid_indices[0])  # dropped, decoded again
+    assert len(keep_all._cache) == 6
+    for a, b in zip(first, again):
+        assert np.array_equal(a.image, b.image) and np.array_equal(a.depth, b.depth)
+    assert np.array_equal(redo.depth, first[0].depth)
+    with pytest.raises(ConfigError, match="data.cache_mb"):
+        with frame_budget(0):
+            pass

@@ -32,6 +32,10 @@ optim:                          # livepose.core.training.FitConfig
 
 data:
   stride: 1                     # use every stride-th frame of each scene
+  cache_mb: null                # decoded training frames kept in memory over all scenes (least recently used out); null = all
+  train_split: null             # {file: scannetv2_train.txt, root: /data/scannet/scans, dataset: {name: scannet}}: every
+                                # scene of a split file, added to train_scenes (docs/training_at_scale.md)
+  val_split: null               # the same for val_scenes
   max_frames: null              # at most this many frames per training scene
   val_max_frames: 60            # at most this many frames per validation scene
   train_scenes:                 # dataset config nodes, opened through the dataset registry

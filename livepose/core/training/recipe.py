@@ -7,6 +7,9 @@ network and load its data, its batches, its loss, its validation and what the we
 file must carry to be rebuilt. :func:`run_recipe` does the rest, the same way for every
 method (a third party's included):
 
+- the scenes: ``data.train_split`` / ``val_split`` (a split file of scene folders under a
+  root) join ``data.train_scenes`` / ``val_scenes``; ``data.cache_mb`` bounds the decoded
+  frames kept in memory (:mod:`livepose.core.training.data`);
 - the run folder: ``out_dir`` when given, else Hydra's run folder (never a fixed path);
 - seeding: ``seed`` seeds torch, numpy and ``random`` *before* :meth:`TrainRecipe.setup`,
   so a network's random initialisation is reproducible (it was not, for two methods);
@@ -159,10 +162,12 @@ def run_recipe(recipe: TrainRecipe, cfg: Any, method_config: Any, method: str) -
     """
     from livepose.core.config import get, to_plain
     from livepose.core.device import resolve_device
-    from livepose.core.training.harness import FitConfig, fit, seed_everything, training_out_dir
+    from livepose.core.training.data import expand_splits, frame_budget
+    from livepose.core.training.harness import FitConfig, seed_everything, training_out_dir
 
     if recipe.export_dtype not in EXPORT_DTYPES:
         raise ConfigError(f"method {method}: TrainRecipe.export_dtype must be one of {EXPORT_DTYPES}, got {recipe.export_dtype!r}")
+    cfg = expand_splits(cfg)  # data.train_split / val_split: every scene of a split file, as scene nodes
     fit_cfg = FitConfig.from_mapping(_optim_settings(cfg, recipe))
     device = resolve_device(get(cfg, "device", "cpu"), "device")
     if device.type not in recipe.devices:
@@ -172,6 +177,15 @@ def run_recipe(recipe: TrainRecipe, cfg: Any, method_config: Any, method: str) -
     torch.set_num_threads(fit_cfg.threads)
     seed_everything(fit_cfg.seed)  # before setup: the network's initial weights follow the seed
     ctx = TrainContext(cfg, method_config, out_dir, fit_cfg.seed, device, dict(to_plain(get(cfg, "data")) or {}))
+    with frame_budget(get(cfg, "data.cache_mb", None)):
+        return _train(recipe, cfg, ctx, fit_cfg, device, out_dir, method)
+
+
+def _train(recipe: TrainRecipe, cfg: Any, ctx: TrainContext, fit_cfg: Any, device: torch.device, out_dir: Path,
+           method: str) -> dict[str, Any]:
+    from livepose.core.config import get
+    from livepose.core.training.harness import fit
+
     model = recipe.setup(ctx)
     if not isinstance(model, torch.nn.Module):
         raise TypeError(f"method {method}: TrainRecipe.setup returned {type(model).__name__}, expected a torch.nn.Module")
