@@ -133,3 +133,34 @@ def test_state_dict_is_compact_and_restores_the_mesh_without_another_update():
     back = LiveGroundTruth(ds, stride=1)
     back.load_state_dict(state)
     _assert_same_mesh(back.mesh(), live.mesh())
+
+
+def test_offered_keyframe_depths_are_not_read_again_and_change_nothing(monkeypatch):
+    """The run's keyframes give their decoded depth to the live GT: fewer reads, the same volume bit for bit."""
+    ds = SceneDataset(12)
+    reads: list[int] = []
+    original = type(ds).depth if hasattr(type(ds), "depth") else None
+
+    def counting_depth(self, index):
+        reads.append(int(index))
+        return original(self, index) if original is not None else (self.frame(index).depth, self.frame(index).intrinsics)
+
+    monkeypatch.setattr(type(ds), "depth", counting_depth, raising=False)
+    base = ds.gt_poses
+    plain = LiveGroundTruth(ds, stride=2)
+    plain.update(11, current_poses(base, 11))
+    plain_reads = sorted(reads)
+    reads.clear()
+    shared = LiveGroundTruth(ds, stride=2)
+    offered = [shared.offer(i, ds.frame(i).depth, ds.frame(i).intrinsics) for i in range(12)]
+    assert offered == [i % 2 == 0 for i in range(12)]  # only frames on the stride grid are kept
+    frame0 = ds.frame(0)
+    assert not shared.offer(0, frame0.depth, frame0.intrinsics)  # already kept
+    shared.update(11, current_poses(base, 11))
+    assert plain_reads == [0, 2, 4, 6, 8, 10, 11] and reads == [11]  # frame t itself was not offered
+    _assert_same_volume(plain.volume, shared.volume)
+    other = LiveGroundTruth(ds, stride=1)
+    frame = ds.frame(4)
+    assert frame.depth.any() and other.offer(4, frame.depth, frame.intrinsics)
+    frame.depth[:] = 0  # a method changing its frame's array cannot change the ground truth
+    assert other.depth_and_intrinsics(4)[0].any()

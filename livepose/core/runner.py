@@ -676,12 +676,20 @@ def _call(hook: Any, name: str, *args: Any) -> None:
         method(*args)
 
 
+def _read_frame(dataset: Any, evaluator: Any, t: int) -> Any:
+    """Frame t from the dataset (a keyframe the session asks for); its depth is offered to the live GT."""
+    frame = dataset[t]
+    if evaluator is not None:
+        evaluator.offer_frame(frame)
+    return frame
+
+
 def _step(setup: _Setup, t: int, ctx: RunContext, track_changes: bool) -> list[Event]:
     """Feed frame t and the estimates issued at t; step the session; record the poses each event moved."""
     session = setup.session
     issued = dict(setup.estimates.get(t, {}))
     before = {bid: rec.integrated_poses() for bid, rec in session.bundles.items()} if track_changes else {}
-    session.add_frame(LazyFrame(t, lambda t=t: setup.dataset[t]), issued.pop(t, None))
+    session.add_frame(LazyFrame(t, lambda t=t: _read_frame(setup.dataset, ctx.evaluator, t)), issued.pop(t, None))
     session.update_poses(issued)
     step_events = session.step()
     ctx.changes = [_change(e, before.get(e.bundle_id), session) for e in step_events] if track_changes else []

@@ -104,6 +104,26 @@ class LiveGroundTruth:
             self._cache_bytes += size
         return item
 
+    def offer(self, index: int, depth: Optional[np.ndarray], intrinsics: np.ndarray) -> bool:
+        """Keep a copy of frame ``index``'s depth read by someone else (the run's keyframes), if it will be fused.
+
+        WHY: ``livepose run`` decodes every keyframe's depth for the method; the live GT
+        decoded the same PNG again at the next checkpoint (about 3 ms a frame at 540x360).
+        The values are those :meth:`depth_and_intrinsics` would read (``Dataset.depth``
+        returns what ``Dataset.frame`` does), so the result is bit for bit the same; a
+        copy, so a method that changes its frame's array cannot change the ground truth.
+        Returns whether it was kept (on the stride grid, not yet cached, within the budget).
+        """
+        index = int(index)
+        if depth is None or index in self._cache or index % self.stride:
+            return False
+        item = (np.array(depth, dtype=np.float32, copy=True), np.array(intrinsics, dtype=np.float64, copy=True))
+        if self._cache_bytes + item[0].nbytes > self._cache_limit:
+            return False
+        self._cache[index] = item
+        self._cache_bytes += item[0].nbytes
+        return True
+
     def target_poses(self, t: int, poses: np.ndarray) -> dict[int, np.ndarray]:
         """frame -> current pose for the selected frames up to t whose pose is valid."""
         out = {}
