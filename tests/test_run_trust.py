@@ -251,7 +251,7 @@ def test_bad_run_settings_are_clear_errors_naming_the_key(tmp_path, override, me
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())  # refused before writing anything
 
 
-def test_cuda_is_refused_in_livepose_run_even_where_a_gpu_exists(monkeypatch, tmp_path):
+def test_cuda_is_refused_for_a_method_that_computes_on_the_cpu_even_where_a_gpu_exists(monkeypatch, tmp_path):
     import torch
 
     from livepose.core.device import resolve_device
@@ -261,8 +261,8 @@ def test_cuda_is_refused_in_livepose_run_even_where_a_gpu_exists(monkeypatch, tm
     assert resolve_device("cuda:1") == torch.device("cuda:1") and resolve_device("cpu") == torch.device("cpu")
     with pytest.raises(ConfigError, match=r"device=cuda:2: this machine has 2 CUDA device"):
         resolve_device("cuda:2")
-    with pytest.raises(ConfigError, match=r"device=cuda: no livepose method runs on a GPU yet"):
-        run_online(_cfg("device=cuda"), tmp_path / "run")
+    with pytest.raises(ConfigError, match=r"device=cuda: method rgbd computes on cpu only \(MethodSpec.devices\)"):
+        run_online(_cfg("device=cuda", "method=rgbd"), tmp_path / "run")
 
 
 def test_run_settings_are_typed():

@@ -263,3 +263,17 @@ def test_the_frame_budget_drops_old_frames_and_decodes_them_again_alike():
     with pytest.raises(ConfigError, match="data.cache_mb"):
         with frame_budget(0):
             pass
+
+
+def test_a_method_that_says_it_runs_on_cuda_must_take_a_device_setting():
+    from livepose.core.interfaces import MethodSpec
+
+    @dataclass
+    class WithDevice:
+        device: str = setting("${device}", "torch device of the network")
+
+    MethodSpec("gpuok", "x", build=lambda c: None, config=WithDevice, devices=("cpu", "cuda"))
+    with pytest.raises(ValueError, match="has no 'device' field"):
+        MethodSpec("gpubad", "x", build=lambda c: None, config=ToyConfig, devices=("cpu", "cuda"))
+    with pytest.raises(ValueError, match="devices must name"):
+        MethodSpec("tpu", "x", build=lambda c: None, devices=("tpu",))

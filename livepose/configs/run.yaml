@@ -16,7 +16,7 @@ defaults:
 
 seed: 0
 max_frames: null                # stop after this many frames (quick looks); null = whole sequence
-device: cpu                     # cpu (cuda | cuda:N are refused: no method runs on a GPU yet)
+device: cpu                     # cpu | cuda | cuda:N: the networks of a method that can (MethodSpec.devices); TSDF + eval stay on the CPU
 save_meshes: true               # mesh_final.ply and gt_final.ply in the run directory | checkpoints: also a
                                 # numbered pair per checkpoint in checkpoint_meshes/ | false
 resume: null                    # path of a session checkpoint (or its run folder) to resume from

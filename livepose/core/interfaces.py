@@ -220,6 +220,10 @@ class MethodSpec:
             :class:`livepose.core.training.TrainRecipe`; ``livepose train method=<name>``
             runs it through :func:`livepose.core.training.run_recipe`, which owns the run
             folder, seeding, resume, threads, device, BatchNorm recalibration and export.
+        devices: the torch device types the method computes on: ``("cpu",)`` (the default:
+            ``livepose run device=cuda`` is refused, naming the method, since the setting would be
+            ignored) or ``("cpu", "cuda")``; the latter needs a ``device`` field in ``config``,
+            whose default ``"${device}"`` follows the run's ``device`` (``method.device`` overrides it).
         train: a training function of its own, ``train(cfg)`` on the whole composed train
             config, returning a dict of figures (for a method whose training does not fit a
             recipe; ``recipe`` wins when both are given).
@@ -241,6 +245,7 @@ class MethodSpec:
     train: Optional[Callable[[Mapping[str, Any]], Any]] = None
     config: Optional[type] = None
     recipe: Optional[Callable[[], Any]] = None
+    devices: tuple[str, ...] = ("cpu",)
 
     @property
     def trainable(self) -> bool:
@@ -256,6 +261,14 @@ class MethodSpec:
             if "name" in {f.name for f in dataclasses.fields(self.config)}:
                 raise ValueError(f"method {self.name!r}: config {self.config.__name__} must not have a 'name' field "
                                  "(livepose adds the registry name)")
+        if not self.devices or any(d not in ("cpu", "cuda") for d in self.devices):
+            raise ValueError(f"method {self.name!r}: devices must name 'cpu' and/or 'cuda', got {self.devices!r}")
+        if "cuda" in self.devices and self.config is not None:
+            import dataclasses
+
+            if "device" not in {f.name for f in dataclasses.fields(self.config)}:
+                raise ValueError(f"method {self.name!r}: devices includes 'cuda' but config {self.config.__name__} has no "
+                                 "'device' field (give it device: str = \"${{device}}\")")
         if self.recipe is not None and not callable(self.recipe):
             raise ValueError(f"method {self.name!r}: recipe must be a TrainRecipe class or a factory returning one, "
                              f"got {self.recipe!r}")

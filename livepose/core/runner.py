@@ -78,7 +78,8 @@ class RunSettings:
 
     seed: int = setting(0, "seeds numpy and torch (and, by default, the simulated pose stream)")
     max_frames: Optional[int] = setting(None, "stop after this many frames; null = the whole sequence", ge=1)
-    device: str = setting("cpu", "cpu | cuda | cuda:N (no bundled method runs on a GPU yet)")
+    device: str = setting("cpu", "cpu | cuda | cuda:N: where a method that can (MethodSpec.devices) runs its networks; "
+                                 "the TSDF engine and the evaluation stay on the CPU")
     save_meshes: Union[bool, Literal["checkpoints"]] = setting(
         True, "true: mesh_final.ply and gt_final.ply | checkpoints: also a numbered pair per checkpoint "
         "(checkpoint_meshes/) | false")
@@ -105,14 +106,23 @@ def run_settings(cfg: Any) -> RunSettings:
     return node_from_config(RunSettings, {k: v for k, v in plain.items() if k in known}, "", ignore=())
 
 
-def _check_device(settings: RunSettings) -> None:
+def _check_device(settings: RunSettings, cfg: Any) -> None:
+    """The run's ``device`` exists here and the method computes there (``MethodSpec.devices``).
+
+    WHY: a method that computes on the CPU would silently ignore ``device=cuda``; the TSDF
+    engine and the evaluation always run on the CPU (docs/performance.md).
+    """
     from livepose.core.device import resolve_device
 
     device = resolve_device(settings.device)
-    if device.type != "cpu":
+    if device.type == "cpu":
+        return
+    name = str(get(cfg, "method.name"))
+    spec = plugins.get_method(name)
+    if device.type not in spec.devices:
         raise ConfigError(
-            f"device={settings.device}: no livepose method runs on a GPU yet (every bundled method computes on the "
-            "CPU, and the setting would be ignored); use device=cpu"
+            f"device={settings.device}: method {name} computes on {' and '.join(spec.devices)} only "
+            f"(MethodSpec.devices), so the setting would be ignored; use device=cpu"
         )
 
 
@@ -583,7 +593,7 @@ def run_online(
     """
     wall_start = time.perf_counter()
     settings = run_settings(cfg)
-    _check_device(settings)
+    _check_device(settings, cfg)
     from livepose.core.threads import apply_threads
 
     apply_threads(settings.threads)
