@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -253,7 +255,7 @@ def test_registered_as_a_learned_trainable_method_with_shipped_weights():
     from livepose.plugins.neuralrecon.method import DEFAULT_WEIGHTS
 
     spec = get_method("neuralrecon")
-    assert spec.deintegration == "learned" and spec.train is not None and not spec.needs_depth
+    assert spec.deintegration == "learned" and spec.recipe is not None and spec.trainable and not spec.needs_depth
     assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 8 * 2**20
     parts = spec.build({"name": "neuralrecon", "weights": "default", "model": {"z_placement": None, "n_vox": None}})
     assert parts.info["integration"] == "non-linear (features)"
@@ -366,3 +368,87 @@ def test_old_scene_states_load_untracked_and_bad_counts_are_named():
         NeuralReconScene(model).load_state_dict(bad)
     with pytest.raises(ConfigError, match="method.exact_site_removal"):
         build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": "yes"})
+
+
+# ----------------------------------------------------------------------------- typed config, recipe
+
+def _method_node(overrides: list[str], kind: str = "run"):
+    from livepose.core.config import compose
+    from livepose.core.method_config import method_config
+    from livepose.core.plugins import get_method
+
+    return method_config(get_method("neuralrecon"), compose(kind, ["method=neuralrecon", *overrides]).method)
+
+
+def test_the_typed_config_has_no_yaml_and_its_defaults_are_the_old_yamls():
+    from livepose.core.method_keys import method_yaml
+    from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
+
+    assert method_yaml("neuralrecon") is None  # method/neuralrecon comes from the ConfigStore
+    cfg = _method_node([])
+    assert isinstance(cfg, NeuralReconMethodConfig)
+    assert (cfg.weights, cfg.untrained, cfg.threads, cfg.exact_site_removal, cfg.empty_fragment) == (
+        "default", False, None, False, "keep")
+    assert cfg.model.given() == {}  # every inference override null: as trained
+    t = cfg.train
+    assert t.posestream == {"name": "simulated", "preset": "scannet_like", "seed": 0}
+    assert (t.filter, t.update_fraction, t.chain_calls, t.init) == (None, 0.7, 0, None)
+    assert t.model.given() == dict(image_height=96, image_width=128, n_vox=32, voxel_size=0.08, alpha=0.5, width=0.5,
+                                   max_depth=3.0, z_placement="floor", floor_z=-0.2, train_num_sample=[256, 1024, 4096])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("method.exact_site_removl=true", "method.exact_site_removl"),  # misspelt: Hydra refuses it, naming it
+    ("method.model.n_voxx=32", "method.model.n_voxx"),
+    ("method.train.chain_call=2", "method.train.chain_call"),
+    ("method.train.model.widht=0.5", "method.train.model.widht"),
+    ("method.threads=abc", "method.threads"),  # wrong type
+    ("method.exact_site_removal=abc", "method.exact_site_removal"),
+    ("method.train.update_fraction=many", "method.train.update_fraction"),
+])
+def test_misspelt_keys_and_wrong_types_fail_at_composition_naming_the_key(override, message):
+    from livepose.core.config import compose
+
+    for kind in ("run", "train"):
+        with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+            compose(kind, ["method=neuralrecon", override])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("+method.exact_site_removl=true", "method=neuralrecon: unknown key exact_site_removl; valid keys: empty_fragment"),
+    ("+method.model.n_voxx=32", "method.model: unknown key n_voxx; valid keys: alpha"),
+    ("+method.train.chain_call=2", "method.train: unknown key chain_call; valid keys: chain_calls"),
+    ("method.train.chain_calls=-1", "method.train.chain_calls: expected an integer >= 0, got -1"),
+    ("method.train.update_fraction=1.5", "method.train.update_fraction: expected a finite number >= 0 and <= 1"),
+    ("method.threads=0", "method.threads: expected an integer >= 1"),
+    ("method.model.n_vox=20", "method.model.n_vox: expected an integer multiple of 8"),
+    ("method.train.model.image_width=100", "method.train.model.image_width: expected an integer multiple of 32"),
+    ("method.model.thresholds=[0,0]", "method.model.thresholds: expected 3 values"),
+    ("method.model.z_placement=up", "method.model.z_placement: expected floor | centre, got 'up'"),
+    ("method.empty_fragment=wipe", "method.empty_fragment: expected keep | clear, got 'wipe'"),
+])
+def test_added_unknown_keys_and_out_of_range_values_are_refused_naming_the_key(override, message):
+    for kind in ("run", "train"):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            _method_node([override], kind)
+
+
+def test_a_built_config_takes_the_same_overrides_as_before():
+    parts = build(_method_node(["method.untrained=true", "method.model.n_vox=16", "method.model.z_placement=floor",
+                                *(f"+method.model.{k}={v}" for k, v in SMALL.items() if k != "n_vox")]))
+    cfg = parts.integrator.model.cfg
+    assert (cfg.n_vox, cfg.z_placement, cfg.image_width, cfg.width) == (16, "floor", 64, 0.25)
+    assert parts.info["weights"] == "untrained"
+
+
+def test_the_shipped_weights_load_and_score_on_a_synthetic_room(tmp_path):
+    """The shipped checkpoint through the typed config, scored by the runner: 36 frames of the default room
+    at 160x120 (two bundles) give F = 0.289 (measured 2026-12-23, identical before the typed config), where
+    untrained weights predict no surface at all (F = 0)."""
+    from livepose.core.config import compose
+    from livepose.core.runner import run_online
+
+    base = ["method=neuralrecon", "method.threads=1", "threads=1", "dataset.n_frames=120", "dataset.height=120",
+            "dataset.width=160", "max_frames=36", "eval.stride=4", "save_meshes=false", "warmup=false"]
+    metrics = run_online(compose("run", base), tmp_path / "shipped")
+    assert 0.25 < metrics["fscore"] < 0.35, metrics["fscore"]

@@ -6,6 +6,7 @@ contribution (the livepose paper, Sec. 4.4). See docs/neuralrecon.md.
 """
 
 from livepose import MethodSpec, hookimpl
+from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
 
 
 def _build(cfg):
@@ -14,10 +15,10 @@ def _build(cfg):
     return build(cfg)
 
 
-def _train(cfg):
-    from livepose.plugins.neuralrecon.train import train
+def _recipe():
+    from livepose.plugins.neuralrecon.train import NeuralReconRecipe
 
-    return train(cfg)
+    return NeuralReconRecipe()
 
 
 @hookimpl
@@ -32,6 +33,7 @@ def register_methods():
             # not z_up: its fragment volume sits on the floor (z_placement) in training, a prior a
             # scene without a known floor cannot give; aligning the hololens sample lowered F
             # (docs/neuralrecon.md)
-            train=_train,
+            config=NeuralReconMethodConfig,  # method/neuralrecon in Hydra's ConfigStore: no yaml
+            recipe=_recipe,  # livepose train method=neuralrecon (livepose.core.training.run_recipe)
         )
     ]

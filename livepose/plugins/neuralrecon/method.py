@@ -14,12 +14,14 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
-from livepose.core.errors import ConfigError, DataFormatError
+from livepose.core.errors import DataFormatError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
-from livepose.plugins.neuralrecon.model import EMPTY_FRAGMENT, NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
+from livepose.core.validation import node_from_config
+from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
+from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
 
 __all__ = ["NeuralReconScene", "NeuralReconIntegrator", "NeuralReconDeintegrator", "build", "load_model",
-           "DEFAULT_WEIGHTS"]
+           "DEFAULT_WEIGHTS", "weights_path"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_small.pt"
 #: the shipped model trained on static poses only (``weights=static``; Table 2 row c, docs/neuralrecon.md)
@@ -140,30 +142,26 @@ def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, A
     return model.eval()
 
 
-def build(cfg: Mapping[str, Any]) -> MethodParts:
-    """MethodParts from the composed ``method`` node (``livepose/configs/method/neuralrecon.yaml``)."""
-    from livepose.core.config import to_plain
+def weights_path(cfg: NeuralReconMethodConfig) -> Optional[Path]:
+    """The weights file ``cfg`` names: the shipped one for ``default`` (or null) / ``static``; None = untrained."""
+    if cfg.untrained:
+        return None
+    if cfg.weights in ("default", "", None):
+        return DEFAULT_WEIGHTS
+    if cfg.weights == "static":
+        return STATIC_WEIGHTS
+    return Path(cfg.weights)
 
-    node = to_plain(cfg) or {}
-    weights = node.get("weights", "default")
-    if weights in ("default", "", None) and node.get("untrained") is not True:
-        weights = DEFAULT_WEIGHTS
-    elif node.get("untrained") is True:
-        weights = None
-    elif weights == "static":
-        weights = STATIC_WEIGHTS
-    if node.get("threads"):
-        torch.set_num_threads(int(node["threads"]))
-    model_over = node.get("model") or {}
-    if not isinstance(model_over, Mapping):
-        raise ConfigError(f"method.model: expected a mapping of network settings, got {model_over!r}")
-    exact = node.get("exact_site_removal", False)
-    if not isinstance(exact, bool):
-        raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
-    empty = node.get("empty_fragment", "keep")
-    if empty not in EMPTY_FRAGMENT:
-        raise ConfigError(f"method.empty_fragment: expected one of {list(EMPTY_FRAGMENT)}, got {empty!r}")
-    model = load_model(weights, model_over)
+
+def build(cfg: NeuralReconMethodConfig | Mapping[str, Any]) -> MethodParts:
+    """MethodParts from a :class:`~.config.NeuralReconMethodConfig` (a mapping of its fields is checked into one)."""
+    if not isinstance(cfg, NeuralReconMethodConfig):
+        cfg = node_from_config(NeuralReconMethodConfig, cfg, "method", label="method=neuralrecon")
+    weights = weights_path(cfg)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    exact, empty = cfg.exact_site_removal, cfg.empty_fragment
+    model = load_model(weights, cfg.model.given())
     deintegrator = NeuralReconDeintegrator(model, exact)
     integrator = NeuralReconIntegrator(model, exact, empty)
     return MethodParts(

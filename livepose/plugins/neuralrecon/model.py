@@ -36,6 +36,7 @@ from torch import nn
 from livepose.core.errors import ConfigError
 from livepose.core.nn.sparse import CoordIndex, SparseTensor, decode, encode, unique_coords
 from livepose.plugins.neuralrecon.backbone import MnasMulti, normalise_image
+from livepose.plugins.neuralrecon.config import EMPTY_FRAGMENT  # what a pass with nothing left does to the TSDF map
 from livepose.plugins.neuralrecon.geometry import back_project, place_fragment_volume
 from livepose.plugins.neuralrecon.sparse_net import SPVCNN, ConvGRU
 
@@ -168,10 +169,6 @@ class FragmentResult:
     loss: Optional[torch.Tensor] = None
     deleted_sites: list = field(default_factory=list)  # per level, sites a keyed de-integration deleted
     empty: bool = False  # no voxel survived some level's occupancy test
-
-
-#: what an integrate pass with nothing left after an occupancy test does to the TSDF map
-EMPTY_FRAGMENT = ("keep", "clear")
 
 
 def log_transform(x: torch.Tensor) -> torch.Tensor:

@@ -32,14 +32,16 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
-from livepose.core.config import get, to_plain
-from livepose.core.errors import ConfigError
+from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Deintegrator, Frame, Integrator, MethodParts, Reconstruction
-from livepose.core.training import batchnorm_recalibration
+from livepose.core.training import TrainContext, TrainRecipe, batchnorm_recalibration, load_final_weights
+from livepose.core.training.data import scene_configs
+from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
 from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
-__all__ = ["Call", "record_trace", "make_episodes", "make_chain_episodes", "run_episode", "train"]
+__all__ = ["Call", "record_trace", "make_episodes", "make_chain_episodes", "run_episode", "NeuralReconRecipe",
+           "network_config", "export_weights"]
 
 
 @dataclass
@@ -235,96 +237,62 @@ def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene], exact_site_r
     return {k: float(np.mean(v)) for k, v in figs.items()}
 
 
-def recalibrate_batchnorm(model: NeuralRecon, scenes: list[_Scene], n_fragments: int = 24, seed: int = 0) -> int:
-    """Re-estimate every BatchNorm's running statistics with the final weights.
+def network_config(cfg: NeuralReconMethodConfig) -> NeuralReconConfig:
+    """The network trained: ``method.train.model`` with the set fields of ``method.model`` on top."""
+    return NeuralReconConfig.from_mapping({**cfg.train.model.given(), **cfg.model.given()})
 
-    Why: MNASNet's BatchNorm momentum is 0.0003 (torchvision's), so after a few hundred
-    CPU steps its running statistics are still near their initial values and eval mode
-    would see features the heads never saw (every occupancy logit < 0). This runs
-    ``n_fragments`` training fragments forward in train mode without gradients, with a
-    cumulative average, then restores the momenta. Returns the fragments used.
+
+class NeuralReconRecipe(TrainRecipe):
+    """``livepose train method=neuralrecon``: update and integration episodes (module docstring).
+
+    The core runs it (:func:`livepose.core.training.run_recipe`): run folder, seed (before
+    :meth:`setup`, so the network's initial weights follow it), threads, resume, the
+    BatchNorm re-estimation after the last step (:meth:`recalibrate`), validation (once,
+    after that re-estimation) and the float16 export.
     """
-    rng = np.random.default_rng(seed)
-    used = 0
-    with batchnorm_recalibration(model):
-        while used < n_fragments:
-            scene = scenes[int(rng.integers(len(scenes)))]
-            state = model.new_state()
-            k = int(rng.integers(len(scene.integrations)))
-            for i in scene.integrations[max(0, k - 1): k + 1]:
-                call = scene.trace[i]
-                frames = [scene.cache.frame(j) for j in call.frames]
-                model.process_fragment(state, torch.from_numpy(np.stack([f.image for f in frames])),
-                                       np.stack([f.intrinsics for f in frames]), call.poses)
-                used += 1
-    model.eval()
-    return used
 
+    export_dtype = "float16"  # the shipped files: half the size; loading casts back
+    #: MNASNet's BatchNorm momentum is torchvision's 0.0003: after a few hundred CPU steps
+    #: its running statistics are still near their initial values and eval mode predicted
+    #: no occupancy at all (every logit < 0) until they were re-estimated on 24 fragments
+    bn_recalibration_batches = 24
 
-def finalize(model: NeuralRecon, final_path: str | Path, scenes: list[_Scene], val_scenes: list[_Scene],
-             exact_site_removal: bool = False) -> dict:
-    """Load ``final.pt`` into ``model``, recalibrate BatchNorm, validate, write ``final.pt`` back."""
-    blob = torch.load(final_path, map_location="cpu", weights_only=True)
-    model.load_state_dict(blob["state_dict"])
-    n = recalibrate_batchnorm(model, scenes)
-    with torch.no_grad():
-        metrics = validate_episodes(model, val_scenes, exact_site_removal) if val_scenes else {}
-    blob["state_dict"] = model.state_dict()
-    blob["meta"]["bn_recalibration_fragments"] = n
-    blob["meta"]["metrics_before_recalibration"] = blob["meta"].get("metrics", {})
-    blob["meta"]["metrics"] = metrics
-    torch.save(blob, final_path)
-    return metrics
+    def setup(self, ctx: TrainContext) -> NeuralRecon:
+        cfg: NeuralReconMethodConfig = ctx.method
+        tcfg = cfg.train
+        self.model_cfg = network_config(cfg)
+        self.exact = cfg.exact_site_removal
+        self.update_fraction = tcfg.update_fraction
+        self.posestream = dict(tcfg.posestream)
+        size = (self.model_cfg.image_height, self.model_cfg.image_width)
+        t0 = time.monotonic()
+        self.scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("max_frames"), tcfg.chain_calls)
+                       for c in scene_configs(ctx.data.get("train_scenes"))]
+        self.val_scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("val_max_frames"))
+                           for c in scene_configs(ctx.data.get("val_scenes"))]
+        if not self.scenes:
+            raise ConfigError("train.data.train_scenes: neuralrecon needs at least one training scene")
+        self.prep_seconds = time.monotonic() - t0
+        model = NeuralRecon(self.model_cfg)
+        if tcfg.init:
+            blob = load_final_weights(tcfg.init)  # names the file when missing or malformed
+            try:
+                model.load_state_dict(blob["state_dict"])
+            except RuntimeError as exc:
+                raise DataFormatError(f"{tcfg.init} (method.train.init): weights do not fit the network of "
+                                      f"method.train.model: {exc}") from exc
+        return model
 
+    def counts(self) -> dict[str, int]:
+        return {"train_scenes": len(self.scenes), "update_episodes": sum(len(s.updates) for s in self.scenes),
+                "integrations": sum(len(s.integrations) for s in self.scenes)}
 
-def export_weights(final: str | Path, dest: str | Path) -> Path:
-    """Copy a ``final.pt`` with its float tensors stored as float16 (half the size; loading casts back)."""
-    blob = torch.load(final, map_location="cpu", weights_only=True)
-    blob["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in blob["state_dict"].items()}
-    dest = Path(str(dest))
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(blob, dest)
-    return dest
-
-
-def train(cfg: Any) -> dict:
-    """Train from the composed ``train`` config; write final.pt (and ``export``); return figures."""
-    from livepose.core.training import fit, training_out_dir
-    from livepose.core.training.data import scene_configs
-
-    method = to_plain(get(cfg, "method")) or {}
-    tcfg = dict(method.get("train") or {})
-    overrides = {k: v for k, v in dict(method.get("model") or {}).items() if v is not None}
-    model_cfg = NeuralReconConfig.from_mapping({**dict(tcfg.get("model") or {}), **overrides})
-    size = (model_cfg.image_height, model_cfg.image_width)
-    posestream = dict(tcfg.get("posestream") or {"name": "simulated", "preset": "scannet_like"})
-    filter_cfg = tcfg.get("filter")
-    p_update = float(tcfg.get("update_fraction", 0.7))
-    chain_calls = tcfg.get("chain_calls", 0)
-    if isinstance(chain_calls, bool) or not isinstance(chain_calls, int) or chain_calls < 0:
-        raise ConfigError(f"method.train.chain_calls: expected an integer >= 0, got {chain_calls!r}")
-    exact = method.get("exact_site_removal", False)
-    if not isinstance(exact, bool):
-        raise ConfigError(f"method.exact_site_removal: expected true or false, got {exact!r}")
-    torch.set_num_threads(int(get(cfg, "optim.threads", 1) or 1))
-    t0 = time.monotonic()
-    scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.max_frames"), chain_calls)
-              for c in scene_configs(get(cfg, "data.train_scenes"))]
-    val_scenes = [_open(c, size, posestream, filter_cfg, get(cfg, "data.val_max_frames"))
-                  for c in scene_configs(get(cfg, "data.val_scenes"))]
-    prep_seconds = time.monotonic() - t0
-    model = NeuralRecon(model_cfg)
-    init = tcfg.get("init")
-    if init:
-        from livepose.plugins.neuralrecon.method import load_model
-
-        model.load_state_dict(load_model(init).state_dict())
-
-    def make_batches(split: str, rng: np.random.Generator):
+    def batches(self, split: str, rng: np.random.Generator):
+        """(scene index, calls, unsupervised context calls): an update episode with probability update_fraction."""
         while True:
-            s = int(rng.integers(len(scenes)))
-            scene = scenes[s]
-            if scene.updates and rng.random() < p_update:
+            s = int(rng.integers(len(self.scenes)))
+            scene = self.scenes[s]
+            if scene.updates and rng.random() < self.update_fraction:
                 calls = scene.updates[int(rng.integers(len(scene.updates)))]
                 yield s, calls, len(calls) - scene.n_supervised  # the context builds the scene, unsupervised
             else:
@@ -332,25 +300,47 @@ def train(cfg: Any) -> dict:
                 first = max(0, k - int(rng.integers(1, 3)))
                 yield s, [scene.trace[i] for i in scene.integrations[first: k + 1]], 0
 
-    def loss_fn(m: NeuralRecon, batch):
+    def loss(self, model: NeuralRecon, batch: tuple) -> tuple[torch.Tensor, dict]:
         s, calls, n_context = batch
-        return run_episode(m, scenes[s], calls, model_cfg.max_depth, n_context, exact)
+        return run_episode(model, self.scenes[s], calls, self.model_cfg.max_depth, n_context, self.exact)
 
-    def validate(m: NeuralRecon) -> dict:
-        return validate_episodes(m, val_scenes, exact)
+    def validate(self, model: NeuralRecon) -> Optional[dict]:
+        return validate_episodes(model, self.val_scenes, self.exact) if self.val_scenes else None
 
-    out_dir = training_out_dir(cfg, "neuralrecon")
-    counts = {"train_scenes": len(scenes), "update_episodes": sum(len(s.updates) for s in scenes),
-              "integrations": sum(len(s.integrations) for s in scenes)}
-    meta = {"model": model_cfg.to_dict(), "posestream": posestream, "data": counts, "method": "neuralrecon",
-            "exact_site_removal": exact}
-    result = fit(model, make_batches, loss_fn, dict(to_plain(get(cfg, "optim")) or {}, seed=int(get(cfg, "seed", 0))),
-                 out_dir, validate=validate if val_scenes else None, meta=meta, resume=bool(get(cfg, "resume", True)))
-    metrics = finalize(model, result.weights, scenes, val_scenes, exact)
-    export = get(cfg, "export")
-    if export:
-        export_weights(result.weights, export)
-    return {"steps": result.steps, "final_loss": result.final_loss, "metrics_before_bn_recalibration": result.metrics,
-            "metrics": metrics,
-            "seconds": round(result.seconds, 1), "prep_seconds": round(prep_seconds, 1), **counts,
-            "weights": str(result.weights), "export": str(export) if export else None}
+    def meta(self) -> dict[str, Any]:
+        return {"model": self.model_cfg.to_dict(), "posestream": self.posestream, "data": self.counts(),
+                "exact_site_removal": self.exact}
+
+    def recalibrate(self, model: NeuralRecon, n_batches: int, rng: np.random.Generator) -> int:
+        """BatchNorm statistics from ``n_batches`` training fragments: one or two integrations from an empty scene.
+
+        Not the default (the loss on training batches): that would run whole episodes, the
+        live-GT fusion and G- included; the statistics are those of the G+ fragment pass the
+        shipped weights were re-estimated with (docs/neuralrecon.md). Counts fragments, not
+        episodes, so the last sample may add one over ``n_batches``. Returns the BatchNorm layers.
+        """
+        if n_batches <= 0:
+            return 0
+        used = 0
+        with batchnorm_recalibration(model) as n_layers:
+            while used < n_batches:
+                scene = self.scenes[int(rng.integers(len(self.scenes)))]
+                state = model.new_state()
+                k = int(rng.integers(len(scene.integrations)))
+                for i in scene.integrations[max(0, k - 1): k + 1]:
+                    call = scene.trace[i]
+                    frames = [scene.cache.frame(j) for j in call.frames]
+                    model.process_fragment(state, torch.from_numpy(np.stack([f.image for f in frames])),
+                                           np.stack([f.intrinsics for f in frames]), call.poses)
+                    used += 1
+        return n_layers
+
+    def finish(self, model: NeuralRecon, out_dir: Path) -> dict[str, Any]:
+        return {**self.counts(), "prep_seconds": round(self.prep_seconds, 1)}
+
+
+def export_weights(final: str | Path, dest: str | Path) -> Path:
+    """A float16 copy of a ``final.pt`` (the core's :func:`~livepose.core.training.export_weights`; ``export=`` does it too)."""
+    from livepose.core.training import export_weights as core_export
+
+    return core_export(Path(final), Path(dest), NeuralReconRecipe.export_dtype)
