@@ -10,7 +10,7 @@ from livepose.core.method_keys import check_method_keys, method_yaml
 from livepose.core.plugins import iter_names
 from livepose.core.runner import run_online
 
-BUNDLED = ("deepvideomvs", "atlas", "neuralrecon")  # the methods with a yaml (rgbd's config is a dataclass)
+BUNDLED = ("deepvideomvs", "atlas")  # the methods with a yaml (rgbd's and neuralrecon's configs are dataclasses)
 
 
 @pytest.mark.parametrize("name", BUNDLED)
@@ -35,7 +35,7 @@ def test_several_unknown_keys_are_all_named():
 
 def test_nested_nodes_stay_the_methods_own_check():
     """method.model.<field> is checked by the learned method itself (its network config)."""
-    cfg = compose("run", ["method=neuralrecon", "+method.model.n_voxx=32"])
+    cfg = compose("run", ["method=atlas", "+method.model.n_voxx=32"])
     check_method_keys(cfg.method)  # top level fine
 
 

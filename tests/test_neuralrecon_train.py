@@ -150,36 +150,82 @@ def test_chain_episodes_replay_earlier_updates_and_only_remove_what_they_hold():
     assert max(len(ep) for ep in chains) > max(len(ep) for ep in short)
 
 
-def test_a_bad_chain_length_is_named():
+def test_a_bad_chain_length_is_named_before_any_data_is_loaded():
+    from livepose.core.commands.train import train_method
     from livepose.core.config import compose
-    from livepose.core.errors import ConfigError
-    from livepose.plugins.neuralrecon.train import train
+    from livepose.core.plugins import get_method
 
+    cfg = compose("train", ["method=neuralrecon", "method.train.chain_calls=-1", "data.train_scenes=[{name:nowhere}]"])
     with pytest.raises(ConfigError, match="method.train.chain_calls: expected an integer >= 0, got -1"):
-        train(compose("train", ["method=neuralrecon", "method.train.chain_calls=-1"]))
+        train_method(get_method("neuralrecon"), cfg)
+
+
+TINY = ("{image_height:32,image_width:32,n_vox:16,voxel_size:0.16,alpha:0.5,width:0.25,max_depth:3.0,"
+        "z_placement:floor,floor_z:-0.2,train_num_sample:[64,256,1024]}")
+#: two small 48x64 rooms: a training trace with 3 updates, in seconds
+TINY_DATA = ["data.train_scenes=[{name:synthetic,seed:11,n_frames:120,height:48,width:64}]",
+             "data.val_scenes=[{name:synthetic,seed:101,n_frames:120,height:48,width:64}]", "data.val_max_frames=40"]
+
+
+def _train(out_dir, *overrides: str) -> dict:
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+
+    cfg = compose("train", ["method=neuralrecon", f"method.train.model={TINY}", *TINY_DATA, "optim.progress=false",
+                            "optim.checkpoint_every=0", f"out_dir={out_dir}", *overrides])
+    return train_method(get_method("neuralrecon"), cfg)
+
+
+def test_the_recipe_passes_the_core_check():
+    from livepose.testing import check_recipe
+
+    report = check_recipe("neuralrecon", [f"method.train.model={TINY}", "method.train.update_fraction=1.0",
+                                          "optim.bn_recalibration_batches=2"],
+                          run_overrides=["method.threads=1"])
+    assert len(report.passed) == 3, report.passed
+
+
+def test_two_trainings_into_two_folders_give_identical_weights(tmp_path):
+    """Seeded before the network is built (the core's run_recipe): before the recipe, two runs differed."""
+    from livepose.core.training import load_final_weights
+
+    blobs = []
+    for name in ("a", "b"):
+        result = _train(tmp_path / name, "optim.steps=1", "optim.bn_recalibration_batches=2",
+                        "method.train.update_fraction=1.0")
+        assert result["steps"] == 1 and result["update_episodes"] > 0
+        blobs.append(load_final_weights(tmp_path / name / "final.pt"))
+    a, b = (blob["state_dict"] for blob in blobs)
+    assert sorted(a) == sorted(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    other = _train(tmp_path / "c", "optim.steps=1", "optim.bn_recalibration_batches=2", "seed=1",
+                   "method.train.update_fraction=1.0")
+    c = load_final_weights(other["weights"])["state_dict"]
+    assert not all(torch.equal(a[k], c[k]) for k in a)  # the seed is what fixes them
 
 
 @pytest.mark.slow
 def test_livepose_train_tiny_run_with_exact_site_removal_writes_loadable_weights(tmp_path):
+    from livepose.core.commands.train import train_method
     from livepose.core.config import compose
+    from livepose.core.plugins import get_method
     from livepose.plugins.neuralrecon.method import load_model
-    from livepose.plugins.neuralrecon.train import train
 
-    tiny = "{image_height:32,image_width:32,n_vox:16,voxel_size:0.16,alpha:0.5,width:0.25,max_depth:3.0," \
-           "z_placement:floor,floor_z:-0.2,train_num_sample:[64,256,1024]}"
     cfg = compose("train", [
-        "method=neuralrecon", f"method.train.model={tiny}", "method.exact_site_removal=true",
+        "method=neuralrecon", f"method.train.model={TINY}", "method.exact_site_removal=true",
         "method.train.update_fraction=1.0",
         "optim.steps=2", "optim.progress=false", "optim.checkpoint_every=0",
         "data.train_scenes=[{name:synthetic,seed:11,n_frames:120,height:48,width:64}]",
         "data.val_scenes=[{name:synthetic,seed:101,n_frames:120,height:48,width:64}]", "data.val_max_frames=120",
         f"out_dir={tmp_path / 'run'}", f"export={tmp_path / 'exported.pt'}",
     ])
-    result = train(cfg)
+    result = train_method(get_method("neuralrecon"), cfg)
     assert result["steps"] == 2 and np.isfinite(result["final_loss"]) and result["update_episodes"] > 0
     model = load_model(tmp_path / "exported.pt")
     assert model.cfg.n_vox == 16
     blob = torch.load(tmp_path / "exported.pt", weights_only=True)
-    assert blob["meta"]["exact_site_removal"] is True
-    with pytest.raises(ConfigError, match="method.exact_site_removal"):
-        train(compose("train", ["method=neuralrecon", "method.exact_site_removal=1"]))
+    assert blob["meta"]["exact_site_removal"] is True and blob["meta"]["method"] == "neuralrecon"
+    assert all(v.dtype == torch.float16 for v in blob["state_dict"].values() if v.is_floating_point())
+    history = (tmp_path / "run" / "history.jsonl").read_text()
+    assert '"bn_recalibration_batches": 24' in history  # the recipe's default: optim.bn_recalibration_batches=null

@@ -242,6 +242,10 @@ def test_every_learned_plugin_resolves_its_folder_through_the_core():
     import livepose.plugins.deepvideomvs.train as dvmvs
     import livepose.plugins.neuralrecon.train as nr
 
-    for module in (atlas, dvmvs, nr):
+    from livepose.core.plugins import get_method
+
+    for name, module in (("atlas", atlas), ("deepvideomvs", dvmvs), ("neuralrecon", nr)):
         src = inspect.getsource(module)
-        assert "training_out_dir(cfg" in src and "outputs/train" not in src, module.__name__
+        # a recipe's folder is run_recipe's own; a train(cfg) of its own must ask the core
+        assert get_method(name).recipe is not None or "training_out_dir(cfg" in src, module.__name__
+        assert "outputs/train" not in src, module.__name__
