@@ -452,3 +452,42 @@ def test_the_shipped_weights_load_and_score_on_a_synthetic_room(tmp_path):
             "dataset.width=160", "max_frames=36", "eval.stride=4", "save_meshes=false", "warmup=false"]
     metrics = run_online(compose("run", base), tmp_path / "shipped")
     assert 0.25 < metrics["fscore"] < 0.35, metrics["fscore"]
+
+
+def config_reference_table() -> str:
+    """The markdown table of every ``method.*`` key of NeuralReconMethodConfig (docs/neuralrecon.md holds it)."""
+    import typing
+    from dataclasses import MISSING, fields, is_dataclass
+
+    from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
+
+    def text(v) -> str:
+        if v is None or isinstance(v, bool):
+            return {None: "null", True: "true", False: "false"}[v]
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k}: {text(x)}" for k, x in v.items()) + "}"
+        if isinstance(v, list):
+            return "[" + ", ".join(text(x) for x in v) + "]"
+        return str(v)
+
+    def rows(cls, prefix):
+        for f in fields(cls):
+            default = f.default if f.default is not MISSING else f.default_factory()
+            if is_dataclass(default):
+                yield from rows(type(default), f"{prefix}{f.name}.")
+                continue
+            m = f.metadata
+            bounds = ", ".join(f"{op} {m[k]:g}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+                               if m.get(k) is not None)
+            doc = m.get("doc", "").replace("|", "\\|") + (f" ({bounds})" if bounds else "")
+            yield f"| `{prefix}{f.name}` | `{text(default)}` | {doc} |"
+
+    return "\n".join(["| key | default | meaning |", "|---|---|---|", *rows(NeuralReconMethodConfig, "method.")])
+
+
+def test_the_docs_config_reference_is_the_dataclass():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "neuralrecon.md").read_text()
+    table = config_reference_table()
+    assert table in doc, "docs/neuralrecon.md: paste tests/test_neuralrecon.py::config_reference_table()\n" + table

@@ -33,7 +33,7 @@ def _node(cls: type, doc: str) -> Any:
     return field(default_factory=cls, metadata={"doc": doc})
 
 
-@dataclass
+@dataclass(repr=False)
 class NetworkOverrides:
     """NeuralReconConfig fields set from the config; ``null`` = as stored with the weights (or the network's default)."""
 
@@ -81,8 +81,11 @@ class NetworkOverrides:
         """The fields that are set (not null), for ``NeuralReconConfig.from_mapping``."""
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
 
+    def __repr__(self) -> str:  # the set fields only: ``livepose run --help`` prints the defaults
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.given().items())})"
 
-@dataclass
+
+@dataclass(repr=False)
 class TrainNetwork(NetworkOverrides):
     """The network trained on the CPU (NeuralReconConfig; null = its default); the original is 640x480, 96^3 at 4 cm, width 1."""
 
