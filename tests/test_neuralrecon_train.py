@@ -205,6 +205,18 @@ def test_two_trainings_into_two_folders_give_identical_weights(tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)  # the seed is what fixes them
 
 
+def test_bad_init_weights_are_named(tmp_path):
+    from livepose.core.errors import DataFormatError
+
+    with pytest.raises(DataFormatError, match="nothing.pt: weights file not found"):  # before any data is loaded
+        _train(tmp_path / "a", f"method.train.init={tmp_path / 'nothing.pt'}", "data.train_scenes=[{name:nowhere}]")
+    other = tmp_path / "other.pt"
+    torch.save({"state_dict": {"backbone2d.conv0.weight": torch.zeros(1)}, "meta": {}}, other)
+    with pytest.raises(DataFormatError, match=r"other.pt \(method.train.init\): weights do not fit"):
+        _train(tmp_path / "b", f"method.train.init={other}", "optim.steps=1")
+    assert not (tmp_path / "b" / "final.pt").exists()
+
+
 @pytest.mark.slow
 def test_livepose_train_tiny_run_with_exact_site_removal_writes_loadable_weights(tmp_path):
     from livepose.core.commands.train import train_method

@@ -265,6 +265,8 @@ class NeuralReconRecipe(TrainRecipe):
         self.update_fraction = tcfg.update_fraction
         self.posestream = dict(tcfg.posestream)
         size = (self.model_cfg.image_height, self.model_cfg.image_width)
+        # read first: a missing or malformed file is named before any scene is prepared
+        init = load_final_weights(tcfg.init) if tcfg.init else None
         t0 = time.monotonic()
         self.scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("max_frames"), tcfg.chain_calls)
                        for c in scene_configs(ctx.data.get("train_scenes"))]
@@ -274,10 +276,9 @@ class NeuralReconRecipe(TrainRecipe):
             raise ConfigError("train.data.train_scenes: neuralrecon needs at least one training scene")
         self.prep_seconds = time.monotonic() - t0
         model = NeuralRecon(self.model_cfg)
-        if tcfg.init:
-            blob = load_final_weights(tcfg.init)  # names the file when missing or malformed
+        if init is not None:
             try:
-                model.load_state_dict(blob["state_dict"])
+                model.load_state_dict(init["state_dict"])
             except RuntimeError as exc:
                 raise DataFormatError(f"{tcfg.init} (method.train.init): weights do not fit the network of "
                                       f"method.train.model: {exc}") from exc
