@@ -277,3 +277,19 @@ def test_a_method_that_says_it_runs_on_cuda_must_take_a_device_setting():
         MethodSpec("gpubad", "x", build=lambda c: None, config=ToyConfig, devices=("cpu", "cuda"))
     with pytest.raises(ValueError, match="devices must name"):
         MethodSpec("tpu", "x", build=lambda c: None, devices=("tpu",))
+
+
+def test_nested_settings_nodes_are_described_key_by_key_and_take_a_dataclass_default():
+    from livepose.core.validation import describe_fields
+
+    @dataclass
+    class Outer:
+        """Outer."""
+
+        scale: float = setting(1.0, "a scale", gt=0)
+        train: ToyTrain = setting(ToyTrain, "training settings")
+
+    a, b = Outer(), Outer()
+    assert a.train == ToyTrain() and a.train is not b.train  # a fresh node per instance
+    text = describe_fields(Outer)
+    assert text.splitlines() == ["scale (1.0): a scale", "train: training settings", "train.width (3): input width"]

@@ -43,6 +43,12 @@ def setting(default: Any = MISSING, doc: str = "", *, gt: Optional[float] = None
     meta = {"doc": doc, "gt": gt, "ge": ge, "lt": lt, "le": le, "finite": finite}
     if default is MISSING:
         return field(metadata=meta)
+    if isinstance(default, type) and is_dataclass(default):  # a nested settings node: a fresh instance each time
+        return field(default_factory=default, metadata=meta)
+    if is_dataclass(default) and not isinstance(default, type):
+        import dataclasses
+
+        return field(default_factory=lambda: dataclasses.replace(default), metadata=meta)
     if isinstance(default, (dict, list)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -70,14 +76,24 @@ def check_keys(raw: Mapping[str, Any], valid: typing.Iterable[str], label: str) 
         raise ConfigError(f"{label}: unknown {what} {', '.join(unknown)}; valid keys: {', '.join(valid)}")
 
 
-def describe_fields(cls: type) -> str:
-    """``key (default): doc`` lines of a settings dataclass, for docs and ``--help`` texts."""
+def describe_fields(cls: type, prefix: str = "") -> str:
+    """``key (default): doc`` lines of a settings dataclass, for docs and ``--help`` texts.
+
+    A nested settings dataclass (``method.train``) gives its own lines, ``train.key (default): doc``.
+    """
     lines = []
     for f in fields(cls):
-        default = "required" if f.default is MISSING and f.default_factory is MISSING else repr(
+        value = MISSING if f.default is MISSING and f.default_factory is MISSING else (
             f.default if f.default is not MISSING else f.default_factory())
-        lines.append(f"{f.name} ({default}): {f.metadata.get('doc', '')}".rstrip(": "))
-    return "\n".join(lines)
+        if value is not MISSING and is_dataclass(value) and not isinstance(value, type):
+            doc = f.metadata.get("doc", "")
+            if doc:
+                lines.append(f"{prefix}{f.name}: {doc}")
+            lines.append(describe_fields(type(value), f"{prefix}{f.name}."))
+            continue
+        default = "required" if value is MISSING else repr(value)
+        lines.append(f"{prefix}{f.name} ({default}): {f.metadata.get('doc', '')}".rstrip(": "))
+    return "\n".join(line for line in lines if line)
 
 
 def node_from_config(cls: type[T], cfg: Any, prefix: str, label: Optional[str] = None,
