@@ -270,7 +270,7 @@ def test_a_method_that_says_it_runs_on_cuda_must_take_a_device_setting():
 
     @dataclass
     class WithDevice:
-        device: str = setting("${device}", "torch device of the network")
+        device: str = setting("cpu", "torch device of the network")
 
     MethodSpec("gpuok", "x", build=lambda c: None, config=WithDevice, devices=("cpu", "cuda"))
     with pytest.raises(ValueError, match="has no 'device' field"):
@@ -293,3 +293,21 @@ def test_nested_settings_nodes_are_described_key_by_key_and_take_a_dataclass_def
     assert a.train == ToyTrain() and a.train is not b.train  # a fresh node per instance
     text = describe_fields(Outer)
     assert text.splitlines() == ["scale (1.0): a scale", "train: training settings", "train.width (3): input width"]
+
+
+def test_a_device_field_follows_the_runs_device_in_the_config_node():
+    from omegaconf import OmegaConf
+
+    from livepose.core.interfaces import MethodSpec
+    from livepose.core.method_config import config_node_class
+
+    @dataclass
+    class WithDevice:
+        device: str = setting("cpu", "torch device of the network")
+
+    spec = MethodSpec("gpunode", "x", build=lambda c: None, config=WithDevice, devices=("cpu", "cuda"))
+    node = OmegaConf.structured(config_node_class(spec))
+    root = OmegaConf.create({"device": "cuda:1", "method": node})
+    assert root.method.device == "cuda:1" and WithDevice().device == "cpu"
+    root.method.device = "cpu"
+    assert root.method.device == "cpu"

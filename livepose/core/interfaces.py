@@ -222,8 +222,9 @@ class MethodSpec:
             folder, seeding, resume, threads, device, BatchNorm recalibration and export.
         devices: the torch device types the method computes on: ``("cpu",)`` (the default:
             ``livepose run device=cuda`` is refused, naming the method, since the setting would be
-            ignored) or ``("cpu", "cuda")``; the latter needs a ``device`` field in ``config``,
-            whose default ``"${device}"`` follows the run's ``device`` (``method.device`` overrides it).
+            ignored) or ``("cpu", "cuda")``; the latter needs a ``device: str`` field in
+            ``config`` (default ``"cpu"``): livepose's config node makes it follow the run's
+            ``device`` (``method.device`` overrides it), and ``build`` moves its networks there.
         train: a training function of its own, ``train(cfg)`` on the whole composed train
             config, returning a dict of figures (for a method whose training does not fit a
             recipe; ``recipe`` wins when both are given).
@@ -268,7 +269,7 @@ class MethodSpec:
 
             if "device" not in {f.name for f in dataclasses.fields(self.config)}:
                 raise ValueError(f"method {self.name!r}: devices includes 'cuda' but config {self.config.__name__} has no "
-                                 "'device' field (give it device: str = \"${{device}}\")")
+                                 "'device' field (give it device: str = \"cpu\")")
         if self.recipe is not None and not callable(self.recipe):
             raise ValueError(f"method {self.name!r}: recipe must be a TrainRecipe class or a factory returning one, "
                              f"got {self.recipe!r}")

@@ -28,11 +28,19 @@ _node_classes: dict[tuple[str, type], type] = {}
 
 
 def config_node_class(spec: MethodSpec) -> type:
-    """The spec's config dataclass with ``name`` (the registry name) added first, for the ConfigStore."""
+    """The spec's config dataclass with ``name`` (the registry name) added first, for the ConfigStore.
+
+    A ``device`` field (a method that runs on a GPU, ``MethodSpec.devices``) defaults to
+    ``${device}`` in the node: ``method.device`` follows the run's (or the training's)
+    ``device`` unless set; the dataclass's own default (``cpu``) serves a method built
+    from a plain mapping.
+    """
     key = (spec.name, spec.config)
     if key not in _node_classes:
-        _node_classes[key] = dataclasses.make_dataclass(
-            f"{spec.config.__name__}Node", [("name", str, dataclasses.field(default=spec.name))], bases=(spec.config,))
+        extra = [("name", str, dataclasses.field(default=spec.name))]
+        if "device" in {f.name for f in dataclasses.fields(spec.config)}:
+            extra.append(("device", str, dataclasses.field(default="${device}")))
+        _node_classes[key] = dataclasses.make_dataclass(f"{spec.config.__name__}Node", extra, bases=(spec.config,))
     return _node_classes[key]
 
 
