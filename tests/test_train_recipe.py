@@ -311,3 +311,21 @@ def test_a_device_field_follows_the_runs_device_in_the_config_node():
     assert root.method.device == "cuda:1" and WithDevice().device == "cpu"
     root.method.device = "cpu"
     assert root.method.device == "cpu"
+
+
+def test_an_unregistered_plugins_config_nodes_leave_the_config_store():
+    from hydra.core.config_store import ConfigStore
+
+    from livepose import hookimpl
+    from livepose.core.config import compose
+    from livepose.core.interfaces import MethodSpec
+    from livepose.core.plugins import register_plugin, reset_plugin_manager
+
+    mod = types.ModuleType("toy_gone_plugin")
+    mod.register_methods = hookimpl(lambda: [MethodSpec("toygone", "toy", build=lambda c: None, config=ToyConfig)])
+    register_plugin(mod, name="toy_gone_plugin")
+    assert compose("run", ["method=toygone"]).method.scale == 1.0
+    reset_plugin_manager()
+    with pytest.raises(ConfigError, match="toygone"):
+        compose("run", ["method=toygone"])
+    assert "toygone.yaml" not in ConfigStore.instance().repo["method"]

@@ -52,6 +52,7 @@ def register_method_configs() -> list[str]:
     from livepose.core.plugins import registry
 
     store = ConfigStore.instance()
+    _forget_stale_nodes(store, set(registry("method")))
     stored = []
     for name, reg in registry("method").items():
         spec = reg.spec
@@ -64,6 +65,24 @@ def register_method_configs() -> list[str]:
             store.store(group="method", name=name, node=node, provider=f"livepose-plugin:{reg.plugin}")
             stored.append(name)
     return stored
+
+
+def _forget_stale_nodes(store: Any, current: set[str]) -> None:
+    """Drop the ``method/*`` nodes livepose stored for methods no longer registered.
+
+    WHY: Hydra's ConfigStore is process-wide; a plugin unregistered (a test's, a notebook's)
+    would otherwise stay composable, and its classes would travel in every pickled config
+    (a submitit job then fails to import the plugin's module).
+    """
+    group = store.repo.get("method")
+    if not isinstance(group, dict):
+        return
+    for key in list(group):
+        node = group[key]
+        provider = str(getattr(node, "provider", "") or "")
+        name = key.removesuffix(".yaml").removesuffix("_schema")
+        if provider.startswith("livepose-plugin:") and name not in current:
+            del group[key]
 
 
 def method_config(spec: MethodSpec, node: Any) -> Any:
