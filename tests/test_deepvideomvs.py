@@ -305,18 +305,13 @@ def test_predictor_resets_recurrent_state_when_tracking_is_lost():
 
 
 def _parts(tmp_path, **overrides):
-    from omegaconf import OmegaConf
-
-    from livepose.plugins.deepvideomvs.method import build
+    """The method built from its typed config (checked as ``livepose run`` checks it) with a tiny random network."""
+    from livepose.core.method_config import build_method
+    from livepose.core.plugins import get_method
 
     torch.manual_seed(0)
     save_checkpoint(FusionNet(TINY), tmp_path / "tiny.pt", (64, 64))
-    cfg = OmegaConf.load(__import__("pathlib").Path(__file__).resolve().parents[1] / "livepose/configs/method/deepvideomvs.yaml")
-    cfg.weights = str(tmp_path / "tiny.pt")
-    cfg.voxel_size = 0.1
-    for key, value in overrides.items():
-        cfg[key] = value
-    return build(cfg)
+    return build_method(get_method("deepvideomvs"), {"weights": str(tmp_path / "tiny.pt"), "voxel_size": 0.1, **overrides})
 
 
 def _bundle(bundle_id, indices, poses, hw=(48, 64)):
@@ -432,14 +427,72 @@ def test_measurement_poses_of_a_new_keyframe_after_an_update(tmp_path, measureme
 
 
 def test_build_rejects_bad_config(tmp_path):
-    with pytest.raises(ConfigError, match="n_measurement_frames"):
+    with pytest.raises(ConfigError, match="method.n_measurement_frames: expected an integer >= 1, got 0"):
         _parts(tmp_path, n_measurement_frames=0)
-    with pytest.raises(ConfigError, match="recompute_depth_on_update"):
+    with pytest.raises(ConfigError, match="method.recompute_depth_on_update: expected true or false"):
         _parts(tmp_path, recompute_depth_on_update="yes")
-    with pytest.raises(ConfigError, match="image_size"):
+    with pytest.raises(ConfigError, match=r"method.image_size: expected \[height, width\], positive multiples of 32"):
         _parts(tmp_path, image_size=[60, 64])
-    with pytest.raises(DataFormatError, match="not found"):
+    with pytest.raises(ConfigError, match="method.model: unknown key"):
+        _parts(tmp_path, weights_dir=str(tmp_path), model={"n_plane": 8})
+    with pytest.raises(DataFormatError, match="method.weights: .*nope.pt: weights file not found"):
         _parts(tmp_path, weights=str(tmp_path / "nope.pt"))
+
+
+def test_the_config_is_a_dataclass_with_the_old_yaml_defaults():
+    """configs/method/deepvideomvs.yaml is gone: its keys and defaults are DeepVideoMVSConfig's."""
+    from livepose.core.config import compose
+    from livepose.core.method_keys import method_yaml
+    from livepose.core.plugins import get_method
+    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig, DeepVideoMVSTrainConfig
+
+    assert get_method("deepvideomvs").config is DeepVideoMVSConfig and method_yaml("deepvideomvs") is None
+    node = compose("run", ["method=deepvideomvs"]).method
+    assert node.name == "deepvideomvs" and node.voxel_size == 0.04 and node.measurement_poses == "arrival"
+    assert node.carve_free_space is True and node.image_size is None and node.train.image_size == [128, 160]
+    assert dict(node.train.model) == {"mnasnet_alpha": 0.35, "fpn_channels": 16, "hyper_channels": 6, "n_planes": 64,
+                                      "min_depth": 0.25, "max_depth": 20.0}
+    assert DeepVideoMVSConfig().train == DeepVideoMVSTrainConfig()
+
+
+@pytest.mark.parametrize("override,message", [
+    ("method.voxel_sise=0.02", "method.voxel_sise"),  # Hydra refuses an unknown key while composing
+    ("method.voxel_size=abc", "method.voxel_size"),  # and a wrong type
+    ("method.lost_limit=1.5", "method.lost_limit"),
+    ("method.train.batch_sise=3", "method.train.batch_sise"),
+    ("method.train.cost_volume_loss=much", "method.train.cost_volume_loss"),
+])
+def test_misspelt_keys_and_wrong_types_fail_while_composing(override, message):
+    from livepose.core.config import compose
+
+    for config in ("run", "train"):
+        with pytest.raises(ConfigError, match=message):
+            compose(config, ["method=deepvideomvs", override])
+
+
+@pytest.mark.parametrize("override,message", [
+    ("+method.voxel_sise=0.02", "method=deepvideomvs: unknown key voxel_sise; valid keys: buffer_size, carve_free_space"),
+    ("+method.train.batch_sise=3", "method.train: unknown key batch_sise; valid keys: batch_size, color_augmentation"),
+    ("method.buffer_size=1", "method.buffer_size: expected an integer >= 2, got 1"),
+    ("method.depth_filter_rel=1.0", "method.depth_filter_rel: expected a finite number >= 0 and < 1, got 1.0"),
+    ("method.measurement_poses=newest", "method.measurement_poses: expected arrival | latest, got 'newest'"),
+    ("method.train.sequence_length=1", "method.train.sequence_length: expected an integer >= 2, got 1"),
+    ("method.train.cost_volume_loss=-1", "method.train.cost_volume_loss: expected a finite number >= 0, got -1"),
+    ("method.train.image_size=[64,60]", r"method.train.image_size: expected \[height, width\], positive multiples of 32"),
+    ("method.train.scale_augmentation=[1.5,0.5]", r"method.train.scale_augmentation: expected \[low, high\]"),
+])
+def test_added_keys_and_values_out_of_range_are_refused_naming_the_key(override, message):
+    """Before anything is built or any training data loaded (livepose run and livepose train alike)."""
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.method_config import build_method
+    from livepose.core.plugins import get_method
+
+    spec = get_method("deepvideomvs")
+    with pytest.raises(ConfigError, match=message):
+        build_method(spec, compose("run", ["method=deepvideomvs", override]).method)
+    with pytest.raises(ConfigError, match=message):
+        train_method(spec, compose("train", ["method=deepvideomvs", override, "data.train_scenes=[{name:nowhere}]"]))
 
 
 def test_consistent_views_counts_agreeing_depth_maps():
@@ -481,5 +534,37 @@ def test_depth_filter_drops_disagreeing_pixels_and_stays_exact(tmp_path):
     assert len(other.store.recent) == 2 and np.array_equal(other.store.recent[-1][0], raw_last)
     with pytest.raises(ConfigError, match="depth_filter_rel"):
         _parts(tmp_path, depth_filter_rel=1.5)
-    with pytest.raises(ConfigError, match="expected numbers"):
+    with pytest.raises(ConfigError, match="method.depth_filter_views: expected an integer >= 1, got 'two'"):
         _parts(tmp_path, depth_filter_views="two")
+
+
+def _config_reference() -> str:
+    """docs/deepvideomvs.md's configuration tables, made from the dataclasses."""
+    import json
+    from dataclasses import MISSING, fields, is_dataclass
+
+    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig, DeepVideoMVSTrainConfig
+
+    def default(f):
+        value = f.default if f.default is not MISSING else f.default_factory()
+        return "(below)" if is_dataclass(value) else f"`{json.dumps(value).replace(' ', '')}`"
+
+    def bounds(f):
+        m = f.metadata
+        return " and ".join(f"{op} {m[k]:g}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+                            if m.get(k) is not None)
+
+    tables = []
+    for cls, prefix in ((DeepVideoMVSConfig, "method."), (DeepVideoMVSTrainConfig, "method.train.")):
+        rows = ["| key | default | range | meaning |", "|---|---|---|---|"]
+        rows += [f"| `{prefix}{f.name}` | {default(f)} | {bounds(f)} | {f.metadata.get('doc', '')} |" for f in fields(cls)]
+        tables.append("\n".join(rows))
+    return "\n\n".join(tables)
+
+
+def test_docs_config_reference_matches_the_dataclass():
+    from pathlib import Path
+
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "deepvideomvs.md").read_text()
+    expected = _config_reference()
+    assert expected in docs, "docs/deepvideomvs.md's configuration tables should read:\n\n" + expected

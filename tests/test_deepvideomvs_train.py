@@ -10,12 +10,13 @@ from livepose.core.config import compose
 
 
 def test_registered_with_training_and_default_weights_build():
+    from livepose.core.method_config import build_method
     from livepose.core.plugins import get_method
+    from livepose.plugins.deepvideomvs.train import FusionNetRecipe
 
     spec = get_method("deepvideomvs")
-    assert spec.train is not None and spec.deintegration == "exact" and not spec.needs_depth
-    cfg = compose("run", ["method=deepvideomvs"]).method
-    parts = spec.build(cfg)
+    assert isinstance(spec.recipe(), FusionNetRecipe) and spec.deintegration == "exact" and not spec.needs_depth
+    parts = build_method(spec, compose("run", ["method=deepvideomvs"]).method)
     assert parts.info["integration"] == "linear (TSDF)"
     assert parts.info["weights"].endswith("fusionnet_synthetic.pt")
     assert parts.info["image_size"] == [128, 160]
@@ -50,6 +51,11 @@ def test_livepose_train_tiny_run_resumes_and_exports(tmp_path):
     assert scene_metrics["fusionnet"]["frames"] >= 1
     net, meta = load_checkpoint(tmp_path / "w.pt")
     assert meta["steps"] == 2 and meta["image_size"] == [64, 64] and net.widths.hyper_channels == 2
+    assert meta["method"] == "deepvideomvs" and meta["train"]["sequence_length"] == 3 and "depth_metrics" in meta
+    import torch
+
+    assert all(v.dtype == torch.float16 for v in torch.load(tmp_path / "w.pt", weights_only=True)["state_dict"].values()
+               if v.is_floating_point())  # the export is float16, final.pt float32
     assert train_cmd.main(args + ["optim.steps=3"]) == 0  # resumes at step 2
     history = [json.loads(s) for s in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     assert [r["step"] for r in history if "loss" in r][-1] == 3
@@ -84,12 +90,38 @@ def test_cost_volume_loss_rewards_the_true_plane_and_skips_invalid_pixels():
     assert float(empty.detach()) == 0.0 and float(cost.grad.abs().sum()) == 0.0
 
 
-def test_cost_volume_loss_config_is_checked():
-    from livepose.core.errors import ConfigError
-    from livepose.plugins.deepvideomvs.train import make_batch_source
+TINY_TRAIN = ["method.train.model={mnasnet_alpha:0.25,fpn_channels:4,hyper_channels:2,n_planes:8}",
+              "method.train.image_size=[64,64]", "method.train.sequence_length=3", "method.train.batch_size=1",
+              "method.train.cost_volume_loss=0.25"]
 
-    with pytest.raises(ConfigError, match="cost_volume_loss"):
-        make_batch_source([], {"cost_volume_loss": -1})
+
+def test_the_recipe_passes_the_core_check():
+    """Two steps on the core's tiny room, a resumed third, and a reconstruction with the final.pt it wrote."""
+    from livepose.testing import check_recipe
+
+    report = check_recipe("deepvideomvs", [*TINY_TRAIN, "data.val_max_frames=8"])
+    assert len(report.passed) == 3, report.passed
+
+
+def test_two_trainings_with_one_seed_give_identical_weights(tmp_path):
+    """The network is built after the core seeded torch: the same seed gives the same final.pt (it did not before)."""
+    import torch
+
+    from livepose.core.commands.train import train_method
+    from livepose.core.plugins import get_method
+    from livepose.core.training import load_final_weights
+
+    spec = get_method("deepvideomvs")
+    common = ["method=deepvideomvs", *TINY_TRAIN, "data.train_scenes=[{name:synthetic,seed:11,n_frames:30,height:48,width:64}]",
+              "data.val_scenes=[]", "optim.steps=1", "optim.progress=false", "seed=5"]
+    states = []
+    for run in ("a", "b", "c"):
+        seed = ["seed=6"] if run == "c" else []
+        train_method(spec, compose("train", [*common, *seed, f"out_dir={tmp_path / run}"]))
+        states.append(load_final_weights(tmp_path / run / "final.pt")["state_dict"])
+    a, b, c = states
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # and the seed matters
 
 
 @pytest.mark.slow
@@ -104,11 +136,12 @@ def test_shipped_weights_do_multi_view_stereo_and_beat_the_plane_sweep():
 
     from livepose.core.datasets.synthetic import SyntheticDataset
     from livepose.core.training.metrics import depth_errors, mean_depth_errors
+    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig
     from livepose.plugins.deepvideomvs.method import load_network
     from livepose.plugins.deepvideomvs.predictor import DepthPredictor
 
     torch.set_num_threads(1)
-    net, size, _ = load_network({})
+    net, size, _ = load_network(DeepVideoMVSConfig())
     scene = SyntheticDataset(scene=0, seed=101, n_frames=90)  # held out: training used seeds 11-14
     predictor = DepthPredictor(net, size, 2, {"keyframe_pose_distance": 0.1}, with_baseline=True)
     gt_median, pred_median, ours, sweep = [], [], [], []

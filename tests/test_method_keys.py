@@ -10,7 +10,7 @@ from livepose.core.method_keys import check_method_keys, method_yaml
 from livepose.core.plugins import iter_names
 from livepose.core.runner import run_online
 
-BUNDLED = ("deepvideomvs", "atlas")  # the methods with a yaml (rgbd's and neuralrecon's configs are dataclasses)
+BUNDLED = ("atlas",)  # the methods with a yaml (rgbd's, neuralrecon's and deepvideomvs's configs are dataclasses)
 
 
 @pytest.mark.parametrize("name", BUNDLED)

@@ -3,22 +3,24 @@
 DeepVideoMVS (Duzceker et al., CVPR 2021) predicts a depth map per keyframe from the
 keyframe, measurement frames chosen from a keyframe buffer, and a ConvLSTM state carried
 along the video; livepose fuses the depths into a TSDF, so de-integration is exact.
-See docs/deepvideomvs.md. Heavy imports (torch) happen in ``build``/``train`` only.
+See docs/deepvideomvs.md. Options: :class:`~.config.DeepVideoMVSConfig` (no yaml).
+Heavy imports (torch) happen in ``build`` and the training recipe only.
 """
 
 from livepose import MethodSpec, hookimpl
+from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig
 
 
-def _build(cfg):
+def _build(cfg: DeepVideoMVSConfig):
     from livepose.plugins.deepvideomvs.method import build
 
     return build(cfg)
 
 
-def _train(cfg):
-    from livepose.plugins.deepvideomvs.train import train
+def _recipe():
+    from livepose.plugins.deepvideomvs.train import FusionNetRecipe
 
-    return train(cfg)
+    return FusionNetRecipe()
 
 
 @hookimpl
@@ -30,6 +32,7 @@ def register_methods():
             build=_build,
             deintegration="exact",
             needs_depth=False,
-            train=_train,
+            config=DeepVideoMVSConfig,  # method/deepvideomvs in Hydra's ConfigStore: no yaml
+            recipe=_recipe,  # livepose train method=deepvideomvs
         )
     ]

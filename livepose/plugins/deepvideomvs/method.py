@@ -32,23 +32,18 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
-from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
 from livepose.core.tsdf import TSDFVolume
 
+from .config import DeepVideoMVSConfig, check_image_size
 from .geometry import consistent_views
 from .keyframes import KeyframeDecision
 from .model import FusionNet, FusionNetWidths
 from .predictor import DepthPredictor, prepare_image
 from .weights import DEFAULT_WEIGHTS, load_checkpoint, load_official_weights
 
-#: which pose a buffered keyframe serves with as a measurement frame: the one it entered the
-#: buffer with (the original; the same for every strategy) or the latest one the method
-#: was given for it (depends on the strategy: no_updates never gives a new one)
-MEASUREMENT_POSES = ("arrival", "latest")
-
-__all__ = ["MEASUREMENT_POSES", "StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
+__all__ = ["StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
 
 
 @dataclass
@@ -73,8 +68,6 @@ class DepthStore:
 
     def __init__(self, predictor: DepthPredictor, recompute_on_update: bool, keep_images: bool,
                  filter_rel: float = 0.0, filter_views: int = 2, measurement_poses: str = "arrival") -> None:
-        if measurement_poses not in MEASUREMENT_POSES:
-            raise ConfigError(f"method.measurement_poses: expected one of {list(MEASUREMENT_POSES)}, got {measurement_poses!r}")
         self.predictor = predictor
         self.measurement_poses = measurement_poses
         self.recompute_on_update = recompute_on_update
@@ -262,94 +255,52 @@ class DVMVSDeintegrator(Deintegrator):
                                        color=stored.image if self.color else None)
 
 
-def load_network(cfg: Mapping[str, Any]) -> tuple[FusionNet, tuple[int, int], str]:
-    """The FusionNet the ``method`` config asks for, its input (h, w), and where its weights came from.
+def load_network(cfg: DeepVideoMVSConfig) -> tuple[FusionNet, tuple[int, int], str]:
+    """The FusionNet the method config asks for, its input (h, w), and where its weights came from.
 
-    ``weights_dir`` (five official files) wins over ``weights`` (a livepose checkpoint;
+    ``weights_dir`` (five official files) wins over ``weights`` (a livepose weights file;
     null = the shipped default).
     """
-    weights_dir = get(cfg, "weights_dir", None)
-    size_cfg = get(cfg, "image_size", None)
-    if weights_dir:
-        net = FusionNet(FusionNetWidths.from_mapping(to_plain(get(cfg, "model", None)) or {}))
-        load_official_weights(net, Path(str(weights_dir)))
-        size = tuple(size_cfg) if size_cfg else (256, 320)
-        source = f"official weights {weights_dir}"
+    if cfg.weights_dir:
+        net = FusionNet(FusionNetWidths.from_mapping(cfg.model))
+        load_official_weights(net, Path(cfg.weights_dir))
+        size = cfg.image_size or (256, 320)
+        source = f"official weights {cfg.weights_dir}"
     else:
-        path = Path(str(get(cfg, "weights", None) or DEFAULT_WEIGHTS))
+        path = Path(cfg.weights or DEFAULT_WEIGHTS)
         net, meta = load_checkpoint(path)
-        size = tuple(size_cfg) if size_cfg else tuple(meta.get("image_size", (256, 320)))
+        size = cfg.image_size or meta.get("image_size", (256, 320))
         source = str(path)
-    if len(size) != 2 or any(int(s) % 32 or int(s) <= 0 for s in size):
-        raise ConfigError(f"method.image_size: expected [height, width], positive multiples of 32, got {list(size)}")
-    return net.eval(), (int(size[0]), int(size[1])), source
+    return net.eval(), check_image_size(size, "method.image_size"), source
 
 
-def _positive(cfg: Any, key: str, default: float) -> float:
-    value = get(cfg, key, default)
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"method.{key}: expected a number, got {value!r}") from None
-    if not out > 0:
-        raise ConfigError(f"method.{key}: expected a positive number, got {value!r}")
-    return out
-
-
-def build(cfg: Mapping[str, Any]) -> MethodParts:
-    """Build the deepvideomvs parts from the composed ``method`` node (configs/method/deepvideomvs.yaml)."""
-    threads = get(cfg, "threads", None)
-    if threads:
-        torch.set_num_threads(int(threads))
+def build(cfg: DeepVideoMVSConfig) -> MethodParts:
+    """Build the deepvideomvs parts from the checked method config."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     net, size, source = load_network(cfg)
-    n_meas = int(get(cfg, "n_measurement_frames", 2))
-    if n_meas < 1:
-        raise ConfigError(f"method.n_measurement_frames: expected >= 1, got {n_meas}")
-    buffer = {
-        "buffer_size": int(get(cfg, "buffer_size", 30)),
-        "keyframe_pose_distance": float(get(cfg, "keyframe_pose_distance", 0.1)),
-        "optimal_t": float(get(cfg, "optimal_t", 0.15)),
-        "optimal_r": float(get(cfg, "optimal_r", 0.0)),
-        "lost_limit": int(get(cfg, "lost_limit", 30)),
-    }
-    recompute = get(cfg, "recompute_depth_on_update", False)
-    if not isinstance(recompute, bool):
-        raise ConfigError(f"method.recompute_depth_on_update: expected true or false, got {recompute!r}")
-    color = bool(get(cfg, "color", True))
-    carve = get(cfg, "carve_free_space", True)
-    if not isinstance(carve, bool):
-        raise ConfigError(f"method.carve_free_space: expected true or false, got {carve!r}")
-    voxel_size = _positive(cfg, "voxel_size", 0.04)
-    trunc_voxels = _positive(cfg, "trunc_voxels", 3.0)
-    max_depth = _positive(cfg, "max_depth", 3.0)
-    weight = _positive(cfg, "weight", 1.0)
-    try:
-        filter_rel = float(get(cfg, "depth_filter_rel", 0.0) or 0.0)
-        filter_views = int(get(cfg, "depth_filter_views", 2))
-    except (TypeError, ValueError):
-        raise ConfigError(f"method.depth_filter_rel / method.depth_filter_views: expected numbers, got "
-                          f"{get(cfg, 'depth_filter_rel', None)!r} and {get(cfg, 'depth_filter_views', None)!r}") from None
-    if not 0.0 <= filter_rel < 1.0 or filter_views < 1:
-        raise ConfigError(f"method.depth_filter_rel must be in [0, 1) and method.depth_filter_views >= 1, "
-                          f"got {filter_rel} and {filter_views}")
-    measurement_poses = get(cfg, "measurement_poses", "arrival")
-    store = DepthStore(DepthPredictor(net, size, n_meas, buffer), recompute_on_update=recompute, keep_images=recompute,
-                       filter_rel=filter_rel, filter_views=filter_views, measurement_poses=measurement_poses)
+    buffer = {"buffer_size": cfg.buffer_size, "keyframe_pose_distance": cfg.keyframe_pose_distance,
+              "optimal_t": cfg.optimal_t, "optimal_r": cfg.optimal_r, "lost_limit": cfg.lost_limit}
+    store = DepthStore(DepthPredictor(net, size, cfg.n_measurement_frames, buffer),
+                       recompute_on_update=cfg.recompute_depth_on_update, keep_images=cfg.recompute_depth_on_update,
+                       filter_rel=cfg.depth_filter_rel, filter_views=cfg.depth_filter_views,
+                       measurement_poses=cfg.measurement_poses)
 
     def new_reconstruction() -> DVMVSReconstruction:
         return DVMVSReconstruction(
-            TSDFVolume(voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth, color=color,
-                       carve_free_space=carve), store
+            TSDFVolume(voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels, max_depth=cfg.max_depth,
+                       color=cfg.color, carve_free_space=cfg.carve_free_space), store
         )
 
     return MethodParts(
         new_reconstruction=new_reconstruction,
-        integrator=DVMVSIntegrator(color=color, weight=weight),
-        deintegrator=DVMVSDeintegrator(color=color, weight=weight),
+        integrator=DVMVSIntegrator(color=cfg.color, weight=cfg.weight),
+        deintegrator=DVMVSDeintegrator(color=cfg.color, weight=cfg.weight),
         info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
-              "widths": net.widths.as_dict(), "n_measurement_frames": n_meas,
-              "recompute_depth_on_update": recompute, "voxel_size": voxel_size, "max_depth": max_depth,
-              "depth_filter_rel": filter_rel, "depth_filter_views": filter_views, "carve_free_space": carve,
-              "measurement_poses": measurement_poses},
+              "widths": net.widths.as_dict(), "n_measurement_frames": cfg.n_measurement_frames,
+              "recompute_depth_on_update": cfg.recompute_depth_on_update, "voxel_size": cfg.voxel_size,
+              "max_depth": cfg.max_depth, "depth_filter_rel": cfg.depth_filter_rel,
+              "depth_filter_views": cfg.depth_filter_views, "carve_free_space": cfg.carve_free_space,
+              "measurement_poses": cfg.measurement_poses},
         stats=store.stats,
     )

@@ -78,26 +78,26 @@ class FusionNetWidths:
     max_depth: float = 20.0
 
     @classmethod
-    def from_mapping(cls, values: Optional[Mapping[str, Any]]) -> "FusionNetWidths":
-        """Build from a config mapping; unknown keys are an error naming them."""
+    def from_mapping(cls, values: Optional[Mapping[str, Any]], key: str = "method.model") -> "FusionNetWidths":
+        """Build from a config mapping; unknown keys and bad values are errors naming ``key`` (the config node)."""
         from livepose.core.errors import ConfigError
 
         values = dict(values or {})
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
-            raise ConfigError(f"method.model: unknown key(s) {unknown}; expected some of {sorted(names)}")
+            raise ConfigError(f"{key}: unknown key(s) {unknown}; expected some of {sorted(names)}")
         try:
             widths = cls(**{k: type(getattr(cls, k))(v) for k, v in values.items()})
         except (TypeError, ValueError) as exc:
-            raise ConfigError(f"method.model: bad value: {exc}") from exc
+            raise ConfigError(f"{key}: bad value: {exc}") from exc
         for name in ("fpn_channels", "hyper_channels", "n_planes"):
             if getattr(widths, name) < 1 or (name == "n_planes" and widths.n_planes < 2):
-                raise ConfigError(f"method.model.{name} must be positive (n_planes >= 2), got {getattr(widths, name)}")
+                raise ConfigError(f"{key}.{name} must be positive (n_planes >= 2), got {getattr(widths, name)}")
         if not 0 < widths.min_depth < widths.max_depth:
-            raise ConfigError(f"method.model: need 0 < min_depth < max_depth, got {widths.min_depth}, {widths.max_depth}")
+            raise ConfigError(f"{key}: need 0 < min_depth < max_depth, got {widths.min_depth}, {widths.max_depth}")
         if widths.mnasnet_alpha <= 0:
-            raise ConfigError(f"method.model.mnasnet_alpha must be > 0, got {widths.mnasnet_alpha}")
+            raise ConfigError(f"{key}.mnasnet_alpha must be > 0, got {widths.mnasnet_alpha}")
         return widths
 
     def as_dict(self) -> dict[str, Any]:

@@ -1,4 +1,9 @@
-"""Training FusionNet with the shared harness (``livepose train method=deepvideomvs``).
+"""Training FusionNet: the plugin's :class:`FusionNetRecipe` (``livepose train method=deepvideomvs``).
+
+The core (:func:`livepose.core.training.run_recipe`) owns the run folder, seeding (before
+the network is built, so two runs with one seed give one network), threads, resume,
+BatchNorm recalibration, ``final.pt`` and the float16 export; this module says what only
+FusionNet knows: its network and data, its batches, its loss and its validation.
 
 A sample is a short run of keyframes from one training scene, chosen as the keyframe
 buffer would (combined pose distance from the previous keyframe); keyframe j > 0 takes
@@ -24,25 +29,26 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from dataclasses import asdict
 from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from livepose.core.config import get, to_plain
-from livepose.core.errors import ConfigError
-from livepose.core.training import fit, training_out_dir
+from livepose.core.training import TrainContext, TrainRecipe
 from livepose.core.training.data import SceneCache, open_scenes, scene_configs
 from livepose.core.training.metrics import depth_errors, mean_depth_errors
 
+from .config import DeepVideoMVSTrainConfig
 from .geometry import pose_distance
 from .keyframes import measurement_penalty
 from .model import FusionNet, FusionNetWidths
 from .predictor import DepthPredictor
-from .weights import load_checkpoint, save_checkpoint
+from .weights import checkpoint_meta, load_checkpoint
 
-__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "cost_volume_loss", "evaluate_depth", "train"]
+__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "cost_volume_loss", "evaluate_depth",
+           "FusionNetRecipe"]
 
 
 def sample_keyframe_run(scene: SceneCache, length: int, keyframe_distance: float, rng: np.random.Generator) -> Optional[list[int]]:
@@ -74,20 +80,14 @@ def _color_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return (x * 255.0).astype(np.float32)
 
 
-def make_batch_source(scenes: Sequence[SceneCache], tcfg: Mapping[str, Any]):
-    """``make_batches(split, rng)`` for :func:`fit`: every random choice comes from ``rng``."""
-    batch_size = int(tcfg.get("batch_size", 2))
-    length = int(tcfg.get("sequence_length", 4))
-    n_meas = int(tcfg.get("n_measurement_frames", 2))
-    kf_dist = float(tcfg.get("keyframe_pose_distance", 0.1))
-    scale_range = tcfg.get("scale_augmentation") or [1.0, 1.0]
-    color = bool(tcfg.get("color_augmentation", True))
-    detach = bool(tcfg.get("detach_measurement_features", True))
-    cv_weight = float(tcfg.get("cost_volume_loss", 0.0) or 0.0)
-    if cv_weight < 0:
-        raise ConfigError(f"method.train.cost_volume_loss must be >= 0, got {cv_weight}")
-    if length < 2:
-        raise ConfigError(f"method.train.sequence_length must be >= 2, got {length}")
+def make_batch_source(scenes: Sequence[SceneCache], tcfg: DeepVideoMVSTrainConfig):
+    """``make_batches(split, rng)`` for the harness: every random choice comes from ``rng``."""
+    batch_size, length, n_meas = tcfg.batch_size, tcfg.sequence_length, tcfg.n_measurement_frames
+    kf_dist = tcfg.keyframe_pose_distance
+    scale_range = tcfg.scale_augmentation or [1.0, 1.0]
+    color = tcfg.color_augmentation
+    detach = tcfg.detach_measurement_features
+    cv_weight = tcfg.cost_volume_loss
 
     def make_batches(split: str, rng: np.random.Generator) -> Iterator[dict]:
         while True:
@@ -230,41 +230,49 @@ def _flat(metrics: Mapping[str, Any], keys=("abs_rel", "abs_error", "rmse", "del
     return flat
 
 
-def train(cfg: Any) -> dict[str, Any]:
-    """``MethodSpec.train``: the whole composed ``train`` config -> final figures."""
-    mcfg = cfg.method
-    tcfg = to_plain(get(mcfg, "train", None)) or {}
-    size = tuple(int(s) for s in tcfg.get("image_size", [128, 160]))
-    if len(size) != 2 or any(s % 32 or s <= 0 for s in size):
-        raise ConfigError(f"method.train.image_size: expected [height, width], multiples of 32, got {list(size)}")
-    init = tcfg.get("init")
-    if init:
-        net, _ = load_checkpoint(Path(str(init)))
-    else:
-        net = FusionNet(FusionNetWidths.from_mapping(tcfg.get("model") or {}))
-    data = cfg.data
-    stride = int(get(data, "stride", 1) or 1)
-    train_scenes = open_scenes(scene_configs(get(data, "train_scenes")), size, stride, get(data, "max_frames", None))
-    val_scenes = open_scenes(scene_configs(get(data, "val_scenes")), size, 1, get(data, "val_max_frames", None))
-    n_meas = int(tcfg.get("n_measurement_frames", 2))
-    kf = float(tcfg.get("keyframe_pose_distance", 0.1))
-    out_dir = training_out_dir(cfg, "deepvideomvs")
-    last_eval: dict[str, Any] = {}
+class FusionNetRecipe(TrainRecipe):
+    """FusionNet's training: keyframe runs from the training scenes, the L1-inv loss (+ the cost-volume term),
+    the online predictor scored on the validation scenes. Exported as float16 (the shipped file's size halves)."""
 
-    def validate(model: FusionNet) -> dict[str, float]:
-        last_eval.clear()
-        last_eval.update(evaluate_depth(model, size, val_scenes, n_meas, with_baseline=True, keyframe_distance=kf))
-        return _flat(last_eval)
+    export_dtype = "float16"
+    devices = ("cpu",)  # the online predictor of the validation feeds CPU tensors; cuda untried (no GPU here)
+    bn_recalibration_batches = 0  # optim.bn_recalibration_batches=50 trained the shipped network (docs/deepvideomvs.md)
 
-    meta = {"widths": net.widths.as_dict(), "image_size": list(size), "train": tcfg,
-            "train_scenes": scene_configs(get(data, "train_scenes")), "val_scenes": scene_configs(get(data, "val_scenes"))}
-    result = fit(net, make_batch_source(train_scenes, tcfg), fusionnet_loss, to_plain(cfg.optim) | {"seed": int(cfg.seed)},
-                 out_dir, validate=validate if val_scenes else None, meta=meta, resume=bool(get(cfg, "resume", True)))
-    (out_dir / "depth_metrics.json").write_text(json.dumps(last_eval, indent=2))
-    export = get(cfg, "export", None)
-    if export:  # float16, to keep the shipped file small
-        Path(str(export)).parent.mkdir(parents=True, exist_ok=True)
-        figures = {"depth_metrics": last_eval, "steps": result.steps, "final_loss": result.final_loss}
-        save_checkpoint(net, Path(str(export)), size, meta={**meta, **figures}, half=True)
-    return {"steps": result.steps, "final_loss": result.final_loss, "seconds": round(result.seconds, 1),
-            "weights": str(result.weights), "exported_to": str(export) if export else None, "depth_metrics": last_eval}
+    def setup(self, ctx: TrainContext) -> FusionNet:
+        tcfg: DeepVideoMVSTrainConfig = ctx.method.train
+        self.tcfg = tcfg
+        self.size = (int(tcfg.image_size[0]), int(tcfg.image_size[1]))
+        if tcfg.init:
+            net, _ = load_checkpoint(Path(tcfg.init), key="method.train.init")
+        else:
+            net = FusionNet(FusionNetWidths.from_mapping(tcfg.model, key="method.train.model"))
+        data = ctx.data
+        self.train_configs = scene_configs(data.get("train_scenes"))
+        self.val_configs = scene_configs(data.get("val_scenes"))
+        train_scenes = open_scenes(self.train_configs, self.size, int(data.get("stride") or 1), data.get("max_frames"))
+        self.val_scenes = open_scenes(self.val_configs, self.size, 1, data.get("val_max_frames"))
+        self.make_batches = make_batch_source(train_scenes, tcfg)
+        self.last_eval: dict[str, Any] = {}
+        self.net = net
+        return net
+
+    def batches(self, split: str, rng: np.random.Generator) -> Iterator[dict]:
+        return self.make_batches(split, rng)
+
+    def loss(self, model: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
+        return fusionnet_loss(model, batch)
+
+    def validate(self, model: FusionNet) -> Optional[dict[str, float]]:
+        if not self.val_scenes:
+            return None
+        self.last_eval = evaluate_depth(model, self.size, self.val_scenes, self.tcfg.n_measurement_frames,
+                                        with_baseline=True, keyframe_distance=self.tcfg.keyframe_pose_distance)
+        return _flat(self.last_eval)
+
+    def meta(self) -> dict[str, Any]:
+        return {**checkpoint_meta(self.net, self.size), "train": asdict(self.tcfg),
+                "train_scenes": self.train_configs, "val_scenes": self.val_configs}
+
+    def finish(self, model: FusionNet, out_dir: Path) -> dict[str, Any]:
+        (out_dir / "depth_metrics.json").write_text(json.dumps(self.last_eval, indent=2))
+        return {"depth_metrics": self.last_eval}

@@ -1,10 +1,10 @@
-"""Loading FusionNet weights: the five official files, or livepose's own checkpoint.
+"""Loading FusionNet weights: the five official files, or a livepose weights file.
 
 Official DeepVideoMVS weights are five plain ``state_dict`` files (``0_feature_extractor``
 ... ``4_decoder``, legacy or zip torch serialisation), one per module; they only fit
-the default widths. livepose's checkpoint (``final.pt`` of ``livepose train``) is one
-file ``{"state_dict": FusionNet state, "meta": {"widths": ..., "image_size": [h, w]}}``,
-so it also carries reduced architectures.
+the default widths. A livepose weights file (``final.pt`` of ``livepose train`` or its
+float16 export, the core's format) is ``{"state_dict": FusionNet state, "meta": {"widths":
+..., "image_size": [h, w], ...}}``, so it also carries reduced architectures.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from livepose.core.nn.layers import state_dict_mismatches
 
 from .model import MODULE_FILES, FusionNet, FusionNetWidths
 
-__all__ = ["DEFAULT_WEIGHTS", "load_official_weights", "load_checkpoint", "save_checkpoint", "official_state_dicts"]
+__all__ = ["DEFAULT_WEIGHTS", "load_official_weights", "load_checkpoint", "save_checkpoint", "checkpoint_meta",
+           "official_state_dicts"]
 
 #: the checkpoint shipped with the plugin (trained with ``livepose train method=deepvideomvs``)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "fusionnet_synthetic.pt"
@@ -74,28 +75,34 @@ def load_official_weights(net: FusionNet, weights_dir: Path | str) -> None:
         getattr(net, attr).load_state_dict(state, strict=True)
 
 
-def save_checkpoint(net: FusionNet, path: Path | str, image_size: tuple[int, int], meta: Optional[dict] = None,
-                    half: bool = False) -> None:
-    """Write livepose's single-file checkpoint (plain values only, so ``weights_only`` loads it).
-
-    ``half`` stores floating tensors as float16 (half the size; loaded back as float32).
-    """
-    state = net.state_dict()
-    if half:
-        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
-    blob = {"state_dict": state, "meta": {**(meta or {}), "widths": net.widths.as_dict(), "image_size": list(image_size)}}
+def save_checkpoint(net: FusionNet, path: Path | str, image_size: tuple[int, int], meta: Optional[dict] = None) -> None:
+    """Write ``net`` as a livepose weights file (the layout of ``final.pt``), e.g. a network built by hand in a test."""
+    blob = {"state_dict": net.state_dict(), "meta": {**(meta or {}), **checkpoint_meta(net, image_size)}}
     torch.save(blob, Path(path))
 
 
-def load_checkpoint(path: Path | str) -> tuple[FusionNet, dict]:
-    """Build the FusionNet a livepose checkpoint describes and load it strictly; return (net, meta)."""
+def checkpoint_meta(net: FusionNet, image_size: tuple[int, int]) -> dict[str, Any]:
+    """What :func:`load_checkpoint` needs beside the weights to rebuild ``net``: its widths and input size."""
+    return {"widths": net.widths.as_dict(), "image_size": [int(image_size[0]), int(image_size[1])]}
+
+
+def load_checkpoint(path: Path | str, key: str = "method.weights") -> tuple[FusionNet, dict]:
+    """Build the FusionNet a livepose weights file describes (``meta.widths``) and load it strictly; return (net, meta).
+
+    The file is read by the core's :func:`~livepose.core.training.load_final_weights`
+    (``weights_only``, float16 exports cast back to float32); errors name ``key`` (the
+    config key that gave the path) and the file.
+    """
+    from livepose.core.training.recipe import load_final_weights
+
     path = Path(path)
-    if not path.is_file():
-        raise DataFormatError(f"method.weights={path}: file not found")
-    blob = _torch_load(path)
-    if not isinstance(blob, dict) or "state_dict" not in blob or "widths" not in blob.get("meta", {}):
-        raise DataFormatError(f"{path}: expected a livepose FusionNet checkpoint {{'state_dict', 'meta': {{'widths', ...}}}}")
-    meta = dict(blob["meta"])
+    try:
+        blob = load_final_weights(path)
+    except DataFormatError as exc:
+        raise DataFormatError(f"{key}: {exc}") from None
+    meta = blob["meta"]
+    if not isinstance(meta.get("widths"), dict):
+        raise DataFormatError(f"{key}: {path}: expected a livepose FusionNet checkpoint {{'state_dict', 'meta': {{'widths', ...}}}}")
     try:
         widths = FusionNetWidths(**meta["widths"])
     except TypeError as exc:
@@ -104,5 +111,5 @@ def load_checkpoint(path: Path | str) -> tuple[FusionNet, dict]:
     problems = state_dict_mismatches(net, blob["state_dict"])
     if problems:
         raise DataFormatError(f"{path} does not match its own widths {meta['widths']}:\n  " + "\n  ".join(problems[:40]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()}, strict=True)
+    net.load_state_dict(blob["state_dict"], strict=True)
     return net, meta
