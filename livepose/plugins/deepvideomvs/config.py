@@ -11,7 +11,7 @@ Kept free of torch: this module is imported whenever the plugin registers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional
 
 from livepose.core.errors import ConfigError
@@ -101,8 +101,8 @@ class DeepVideoMVSConfig:
                                            "the truncation band only)")
     weight: float = setting(1.0, "weight of each keyframe's depth", gt=0)
     threads: Optional[int] = setting(None, "torch threads for inference (null = leave as is)", ge=1)
-    train: DeepVideoMVSTrainConfig = field(default_factory=DeepVideoMVSTrainConfig, metadata={
-        "doc": "training settings, read only by `livepose train method=deepvideomvs`"})
+    train: DeepVideoMVSTrainConfig = setting(DeepVideoMVSTrainConfig, "training settings, read only by `livepose train "
+                                                                       "method=deepvideomvs`")
 
     def __post_init__(self) -> None:
         if self.measurement_poses not in MEASUREMENT_POSES:
