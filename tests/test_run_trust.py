@@ -66,6 +66,18 @@ def test_a_finished_identical_run_is_skipped_and_left_untouched(finished, tmp_pa
     assert "skipped" in caplog.text
 
 
+def test_a_finished_run_whose_numbers_were_written_otherwise_is_the_same_run(finished, tmp_path):
+    """3 and 3.0 (a config that became typed) are the same setting: skipped, not refused with no key named."""
+    out = _copy(finished, tmp_path / "run")
+    metrics = json.loads((out / "metrics.json").read_text())
+    inputs = metrics["fingerprint_inputs"]
+    key = next(k for k, v in inputs.items() if isinstance(v, float) and v.is_integer())
+    inputs[key] = int(inputs[key])
+    metrics["fingerprint"] = "sha256:" + "0" * 64  # as an older livepose would have hashed it
+    (out / "metrics.json").write_text(json.dumps(metrics))
+    assert run_online(_cfg(), out)["skipped"] is True
+
+
 def test_a_finished_other_run_is_refused_naming_the_keys_and_overwrite_replaces_it(finished, tmp_path):
     out = _copy(finished, tmp_path / "run")
     before = _snapshot(out)

@@ -759,12 +759,13 @@ def _skip_or_refuse(folder: RunFolder, setup: _Setup) -> dict[str, Any]:
     if old is None:
         raise ConfigError(f"{folder.path / METRICS_FILE}: the folder holds a run whose metrics.json cannot be read; "
                           "add overwrite=true to replace it, or choose another folder")
-    if old.get("fingerprint") == setup.fingerprint:
+    saved = old.get("fingerprint_inputs")
+    same = old.get("fingerprint") == setup.fingerprint or (isinstance(saved, dict) and not differing_keys(saved, setup.inputs))
+    if same:  # equal values written differently (3 and 3.0, after a config became typed) are the same settings
         log.info("%s: skipped: the folder already holds the finished result of this configuration (fingerprint %s); "
                  "add overwrite=true to compute it again", folder.path, setup.fingerprint[:19])
         _raise_if_unscored(old, folder.path)
         return {**old, "skipped": True}
-    saved = old.get("fingerprint_inputs")
     if isinstance(saved, dict):
         why = f"other settings for {differing_keys(saved, setup.inputs)}: {describe_differences(saved, setup.inputs)}"
     else:
