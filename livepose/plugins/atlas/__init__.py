@@ -6,6 +6,7 @@ re-predicts the TSDF only around what changed. See docs/atlas.md.
 """
 
 from livepose import MethodSpec, hookimpl
+from livepose.plugins.atlas.config import AtlasMethodConfig
 
 
 def _build(cfg):
@@ -14,10 +15,10 @@ def _build(cfg):
     return build(cfg)
 
 
-def _train(cfg):
-    from livepose.plugins.atlas.train import train
+def _recipe():
+    from livepose.plugins.atlas.train import AtlasRecipe  # torch and the training code only when training
 
-    return train(cfg)
+    return AtlasRecipe()
 
 
 @hookimpl
@@ -30,6 +31,7 @@ def register_methods():
             deintegration="exact",
             needs_depth=False,
             z_up=True,
-            train=_train,
+            config=AtlasMethodConfig,  # method/atlas in Hydra's ConfigStore: no yaml
+            recipe=_recipe,  # livepose train method=atlas, run by livepose.core.training.run_recipe
         )
     ]

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import torch
 
-from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import MethodParts
+from livepose.plugins.atlas.config import AtlasMethodConfig
 from livepose.plugins.atlas.model import AtlasConfig, AtlasNet
 from livepose.plugins.atlas.reconstruction import AtlasDeintegrator, AtlasIntegrator, AtlasReconstruction
 
@@ -25,27 +25,23 @@ def resolve_weights(value: Any) -> Path:
     return path
 
 
-def load_network(weights: Any, model_cfg: Any = None) -> tuple[AtlasNet, dict[str, Any]]:
+def load_network(weights: Any, model_cfg: Optional[Mapping[str, Any]] = None) -> tuple[AtlasNet, dict[str, Any]]:
     """The network in eval mode and a short description of where its weights came from.
 
-    A livepose ``final.pt`` carries its architecture in ``meta.model``; an official
-    Lightning checkpoint (``state_dict`` with detectron2 names) needs ``model_cfg`` and
-    goes through the key mapping, whose report lists every unmapped key.
+    A livepose ``final.pt`` (read by the core's :func:`~livepose.core.training.load_final_weights`)
+    carries its architecture in ``meta.model``; an official Lightning checkpoint
+    (``state_dict`` with detectron2 names) needs ``model_cfg`` and goes through the key
+    mapping, whose report lists every unmapped key.
     """
+    from livepose.core.training.recipe import load_final_weights
     from livepose.plugins.atlas.checkpoint import load_official_state_dict
 
     path = resolve_weights(weights)
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a bad file
-        raise DataFormatError(f"{path}: not a readable weights file ({exc})") from exc
-    if not isinstance(blob, Mapping) or "state_dict" not in blob:
-        raise DataFormatError(f"{path}: expected a dict with 'state_dict' (livepose final.pt or Lightning .ckpt)")
-    state = blob["state_dict"]
-    meta = blob.get("meta") or {}
+    blob = load_final_weights(path)  # also reads a Lightning .ckpt: {"state_dict": tensors, ...}
+    state, meta = blob["state_dict"], blob["meta"]
     official = any(k.startswith("backbone2d.0.bottom_up.stem") or k.startswith("model.backbone2d") for k in state)
-    if model_cfg is not None:
-        cfg = AtlasConfig.from_mapping(to_plain(model_cfg))
+    if model_cfg:  # {} / None: the architecture the file records
+        cfg = AtlasConfig.from_mapping(model_cfg)
     elif "model" in meta:
         cfg = AtlasConfig.from_mapping(meta["model"])
     elif official:
@@ -67,32 +63,27 @@ def load_network(weights: Any, model_cfg: Any = None) -> tuple[AtlasNet, dict[st
     return net.eval(), info
 
 
-def build(cfg: Mapping[str, Any]) -> MethodParts:
-    """MethodParts for the composed ``method`` node (see ``configs/method/atlas.yaml``)."""
-    torch.set_num_threads(int(get(cfg, "threads", 1) or 1))
-    net, info = load_network(get(cfg, "weights", "default"), to_plain(get(cfg, "model")))
+def build(cfg: AtlasMethodConfig) -> MethodParts:
+    """MethodParts for the checked ``method`` config (:class:`~livepose.plugins.atlas.config.AtlasMethodConfig`)."""
+    torch.set_num_threads(cfg.threads)
+    net, info = load_network(cfg.weights, cfg.model)
     for p in net.parameters():
         p.requires_grad_(False)
-    store = str(get(cfg, "store", "features"))
-    margin = int(get(cfg, "margin_blocks", 1))
-    context = int(get(cfg, "context_blocks", 1))
-    block_size = int(get(cfg, "block_size", 8))
-    frac_bits = int(get(cfg, "frac_bits", 16))
-    reprediction = str(get(cfg, "reprediction", "local"))
-    max_depth = get(cfg, "max_depth", None)
-    bounds = to_plain(get(cfg, "volume_bounds", None))
-    extra = {"reprediction": reprediction, "max_depth": max_depth, "volume_bounds": bounds}
-    AtlasReconstruction(net, store, margin, context, block_size, frac_bits, **extra)  # validate the settings now
+    settings = {"store": cfg.store, "margin_blocks": cfg.margin_blocks, "context_blocks": cfg.context_blocks,
+                "block_size": cfg.block_size, "frac_bits": cfg.frac_bits, "reprediction": cfg.reprediction,
+                "max_depth": cfg.max_depth, "volume_bounds": cfg.volume_bounds}
+    AtlasReconstruction(net, **settings)  # the checks that need the network (block_size vs its divisor) fail now
 
     def new_reconstruction() -> AtlasReconstruction:
-        return AtlasReconstruction(net, store, margin, context, block_size, frac_bits, **extra)
+        return AtlasReconstruction(net, **settings)
 
     return MethodParts(
         new_reconstruction=new_reconstruction,
         integrator=AtlasIntegrator(),
         deintegrator=AtlasDeintegrator(),
-        info={"integration": "linear (features)", "store": store, "voxel_size": net.cfg.voxel_size,
-              "reprediction": reprediction, "max_depth": max_depth if max_depth is not None else net.cfg.max_depth,
-              "volume_bounds": bounds,
+        info={"integration": "linear (features)", "store": cfg.store, "voxel_size": net.cfg.voxel_size,
+              "reprediction": cfg.reprediction,
+              "max_depth": cfg.max_depth if cfg.max_depth is not None else net.cfg.max_depth,
+              "volume_bounds": cfg.volume_bounds,
               "receptive_radius_voxels": net.receptive_radius_voxels(), **info},
     )

@@ -22,14 +22,11 @@ import torch.nn.functional as F
 
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import Bundle, Deintegrator, Frame, Integrator, Reconstruction
+from livepose.plugins.atlas.config import REPREDICTION_MODES, STORE_MODES, check_volume_bounds
 from livepose.plugins.atlas.model import AtlasNet
 from livepose.plugins.atlas.volume import BlockFeatureVolume
 
 FEATURE_STRIDE = 4
-STORE_MODES = ("features", "images")
-#: local: after an event the 3D net runs around the changed blocks only (livepose);
-#: full: over every allocated block, as the original runs it over its whole volume
-REPREDICTION_MODES = ("local", "full")
 
 
 def preprocess(frame: Frame, image_size: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
@@ -283,16 +280,9 @@ class AtlasReconstruction(Reconstruction):
 
 
 def _check_bounds(value: Any) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """``volume_bounds`` as (lo (3,), hi (3,)) float64 metres, or None."""
-    if value is None:
-        return None
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = np.zeros(0)
-    if arr.shape != (2, 3) or not np.all(np.isfinite(arr)) or not np.all(arr[1] > arr[0]):
-        raise ConfigError(f"method.volume_bounds: expected [[x0, y0, z0], [x1, y1, z1]] in metres with x1 > x0 ..., got {value!r}")
-    return arr[0].copy(), arr[1].copy()
+    """``volume_bounds`` as (lo (3,), hi (3,)) float64 metres, or None (checked by ``config.check_volume_bounds``)."""
+    box = check_volume_bounds(value)
+    return None if box is None else (np.array(box[0], np.float64), np.array(box[1], np.float64))
 
 
 class AtlasIntegrator(Integrator):

@@ -9,11 +9,13 @@ measured depth (by more than the truncation) is a known +1.
 A sample is a random set of frames from a window of the sequence, back-projected into a
 random block-aligned crop of the scene grid, exactly as inference back-projects (same
 pre-processing, same nearest-pixel rule), but with float sums so gradients reach the
-2D network. The loop itself is the shared harness (:func:`livepose.core.training.fit`).
+2D network. :class:`AtlasRecipe` hands these to the core's runner
+(:func:`livepose.core.training.run_recipe`), which owns the loop and everything around it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -23,32 +25,19 @@ from typing import Any, Iterator, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from livepose.core.config import get, to_plain
 from livepose.core.errors import ConfigError
+from livepose.core.training.recipe import TrainContext, TrainRecipe
+from livepose.plugins.atlas.config import AtlasMethodConfig, AtlasTrainConfig
 from livepose.plugins.atlas.model import REDUCED_MODEL, AtlasConfig, AtlasNet, tsdf_loss
 from livepose.plugins.atlas.reconstruction import feature_intrinsics, preprocess
 from livepose.plugins.atlas.volume import backproject_frame
 
-# Atlas's own training keys (``method.train.*``); the common ones (optim, data, out_dir,
-# seed, export) come from ``livepose/configs/train.yaml``.
 #: Target of voxels no depth map observed (neither near a surface nor seen free). The
 #: original initialises its GT to +1 in its sign (positive = behind the surface) and its
 #: loss trains whole unobserved z-columns (outside the room) to that value; in livepose's
 #: sign (positive = in front) the same value is -1. Using +1 here (as before) taught the
 #: fine head "free" behind every wall, a thin negative shell between two positive regions.
 UNOBSERVED_TSDF = -1.0
-
-DEFAULT_TRAIN = {
-    "gt_stride": 2,  # every n-th loaded frame is fused into the ground truth
-    "frames_per_sample": 8,
-    "window": 60,  # a sample's frames come from this many consecutive loaded frames
-    "crop": [40, 40, 32],  # finest voxels; multiples of the block size
-    "val_samples": 4,
-    "color_augmentation": False,
-    "balance": True,  # balance truncation band vs free space in the loss (see model.tsdf_loss)
-    "mask_unseen": True,  # score only voxels that got features from the sample's frames
-    "init": None,  # start from these weights (a livepose final.pt) instead of random
-}
 
 
 @dataclass
@@ -195,28 +184,33 @@ def backproject_dense(
     return mean.view(c, *dims), counts.view(*dims)
 
 
-def sample_batches(scenes: Sequence[SceneData], params: Mapping[str, Any], rng: np.random.Generator, block: int = 8) -> Iterator[dict]:
-    """Endless random samples: scene, frame set, block-aligned crop (all from ``rng``)."""
-    crop = np.array(params["crop"], dtype=np.int64)
+def sample_batches(scenes: Sequence[SceneData], train: AtlasTrainConfig, voxel_size: float, rng: np.random.Generator,
+                   block: int = 8) -> Iterator[dict]:
+    """Endless random samples: scene, frame set, block-aligned crop (all from ``rng``).
+
+    ``train`` gives the crop, the window, the frames per sample and the loss options;
+    ``voxel_size`` is the network's finest voxel (metres).
+    """
+    crop = np.array(train.crop, dtype=np.int64)
     while True:
         scene = scenes[int(rng.integers(len(scenes)))]
         n = scene.images.shape[0]
-        window = min(int(params["window"]), n)
+        window = min(train.window, n)
         start = int(rng.integers(0, n - window + 1))
-        k = min(int(params["frames_per_sample"]), window)
+        k = min(train.frames_per_sample, window)
         idx = np.sort(rng.choice(np.arange(start, start + window), size=k, replace=False))
         dims = np.array(scene.tsdf[-1].shape)
         crop_dims = np.minimum(crop, dims)
         # centre the crop near the cameras' look-at points, jittered by whole blocks
         look = scene.poses[idx, :3, 3] + scene.poses[idx, :3, 2] * 1.5
-        centre = np.round(look.mean(axis=0) / params["voxel_size"]).astype(np.int64) - scene.origin
+        centre = np.round(look.mean(axis=0) / voxel_size).astype(np.int64) - scene.origin
         lo = centre - crop_dims // 2 + rng.integers(-1, 2, 3) * block
         lo = np.clip((lo // block) * block, 0, dims - crop_dims)
         color = None
-        if params.get("color_augmentation", False):  # per frame: gain, bias, gamma (exposure / white-balance-like)
+        if train.color_augmentation:  # per frame: gain, bias, gamma (exposure / white-balance-like)
             color = (rng.uniform(0.75, 1.25, (k, 3)), rng.uniform(-0.08, 0.08, (k, 1)), rng.uniform(0.8, 1.25, (k, 1)))
         yield {"scene": scene, "frames": idx, "lo": lo, "dims": crop_dims, "color": color,
-               "balance": bool(params.get("balance", False)), "mask_unseen": bool(params.get("mask_unseen", False))}
+               "balance": train.balance, "mask_unseen": train.mask_unseen}
 
 
 def jitter_colors(images: torch.Tensor, color: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> torch.Tensor:
@@ -249,80 +243,65 @@ def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, 
     return loss, {f"loss_s{s}": v for s, v in enumerate(per_scale)}
 
 
-def _merged_params(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    params = dict(DEFAULT_TRAIN)
-    user = to_plain(get(cfg, "method.train")) or {}
-    for key, value in user.items():
-        if key not in params:
-            raise ConfigError(f"method.train.{key}: unknown atlas training key; known: {sorted(params)}")
-        params[key] = value
-    crop = [int(v) for v in params["crop"]]
-    if len(crop) != 3 or any(v <= 0 or v % 8 for v in crop):
-        raise ConfigError(f"method.train.crop: expected three positive multiples of 8, got {params['crop']}")
-    return params
+class AtlasRecipe(TrainRecipe):
+    """``livepose train method=atlas``: what only Atlas knows about its training.
 
-
-def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """Train Atlas with the shared harness; writes ``out_dir/final.pt`` and returns figures.
-
-    ``cfg`` is the composed ``train`` config: ``method`` (the atlas node; ``model`` is the
-    architecture, ``train`` Atlas's sampling keys), ``optim``, ``data``, ``out_dir``,
-    ``seed``, ``export``.
+    The core (:func:`livepose.core.training.run_recipe`) owns the run folder, the seed,
+    threads, resume, BatchNorm recalibration (none by default: Atlas never needed it) and
+    the exported file (float32, as shipped). The network is built first in :meth:`setup`,
+    right after the core seeds torch, so its initial weights follow ``seed`` alone.
     """
-    import shutil
 
-    from livepose.core.datasets import open_dataset
-    from livepose.core.training import fit, training_out_dir
-    from livepose.core.training.data import scene_configs
+    export_dtype = "float32"
+    bn_recalibration_batches = 0
 
-    params = _merged_params(cfg)
-    model_cfg = AtlasConfig.from_mapping(to_plain(get(cfg, "method.model")) or REDUCED_MODEL)
-    params["voxel_size"] = model_cfg.voxel_size
-    optim = dict(to_plain(get(cfg, "optim")) or {})
-    optim["seed"] = int(get(cfg, "seed", 0) or 0)
-    torch.set_num_threads(int(optim.get("threads", 1)))
-    stride = int(get(cfg, "data.stride", 1) or 1)
+    def setup(self, ctx: TrainContext) -> AtlasNet:
+        method: AtlasMethodConfig = ctx.method
+        self.train_cfg = method.train
+        self.model_cfg = AtlasConfig.from_mapping(method.model or REDUCED_MODEL)
+        net = AtlasNet(self.model_cfg)
+        if self.train_cfg.init:
+            from livepose.plugins.atlas.method import load_network
 
-    def load(configs: Any, max_frames: Optional[int]) -> list[SceneData]:
-        out = []
-        for c in scene_configs(configs):
-            ds = open_dataset(dict(c))
-            out.append(prepare_scene(ds, model_cfg, stride, int(params["gt_stride"]), max_frames=max_frames))
-        return out
+            init_net, _ = load_network(self.train_cfg.init, self.model_cfg.to_dict())
+            net.load_state_dict(init_net.state_dict())
+        t0 = time.monotonic()
+        stride = int(ctx.data.get("stride", 1) or 1)
+        self.scenes = self._load(ctx.data.get("train_scenes"), ctx.data.get("max_frames"), stride)
+        if not self.scenes:
+            raise ConfigError("data.train_scenes: no training scenes given")
+        self.val_scenes = self._load(ctx.data.get("val_scenes"), ctx.data.get("val_max_frames"), stride)
+        self.prep_seconds = time.monotonic() - t0
+        return net
 
-    t0 = time.monotonic()
-    scenes = load(get(cfg, "data.train_scenes"), get(cfg, "data.max_frames"))
-    if not scenes:
-        raise ConfigError("data.train_scenes: no training scenes given")
-    val_scenes = load(get(cfg, "data.val_scenes"), get(cfg, "data.val_max_frames"))
-    prep_s = time.monotonic() - t0
-    torch.manual_seed(optim["seed"])
-    net = AtlasNet(model_cfg)
-    if params.get("init"):
-        from livepose.plugins.atlas.method import load_network
+    def _load(self, configs: Any, max_frames: Optional[int], stride: int) -> list[SceneData]:
+        from livepose.core.datasets import open_dataset
+        from livepose.core.training.data import scene_configs
 
-        init_net, _ = load_network(params["init"], model_cfg.to_dict())
-        net.load_state_dict(init_net.state_dict())
+        return [prepare_scene(open_dataset(dict(c)), self.model_cfg, stride, self.train_cfg.gt_stride, max_frames=max_frames)
+                for c in scene_configs(configs)]
 
-    def make_batches(split: str, rng: np.random.Generator):
-        return sample_batches(scenes, params, rng)
+    def batches(self, split: str, rng: np.random.Generator) -> Iterator[dict]:
+        return sample_batches(self.scenes, self.train_cfg, self.model_cfg.voxel_size, rng)
 
-    def validate(model: torch.nn.Module) -> dict[str, float]:
+    def loss(self, model: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        return sample_loss(model, batch)
+
+    def validate(self, model: AtlasNet) -> dict[str, float]:
+        """Mean loss over ``val_samples`` fixed (seed 12345), unjittered samples of each validation scene."""
+        plain = dataclasses.replace(self.train_cfg, color_augmentation=False)
         out: dict[str, float] = {}
-        for scene in val_scenes:
-            gen = sample_batches([scene], {**params, "color_augmentation": False}, np.random.default_rng(12345))
-            out[f"val_loss[{scene.name}]"] = float(np.mean([float(sample_loss(model, next(gen))[0]) for _ in range(int(params["val_samples"]))]))
+        for scene in self.val_scenes:
+            gen = sample_batches([scene], plain, self.model_cfg.voxel_size, np.random.default_rng(12345))
+            losses = [float(sample_loss(model, next(gen))[0]) for _ in range(plain.val_samples)]
+            out[f"val_loss[{scene.name}]"] = float(np.mean(losses))
         return out
 
-    meta = {"model": model_cfg.to_dict(), "train": params, "prep_seconds": prep_s,
-            "train_scenes": [s.name for s in scenes], "val_scenes": [s.name for s in val_scenes]}
-    out_dir = training_out_dir(cfg, "atlas")
-    result = fit(net, make_batches, sample_loss, optim, out_dir, validate=validate, meta=meta,
-                 resume=bool(get(cfg, "resume", True)))
-    export = get(cfg, "export")
-    if export:
-        Path(str(export)).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(result.weights, str(export))
-    return {"steps": result.steps, "final_loss": result.final_loss, **result.metrics,
-            "train_seconds": round(result.seconds, 1), "prep_seconds": round(prep_s, 1),
-            "weights": str(result.weights), "export": str(export) if export else None}
+    def meta(self) -> dict[str, Any]:
+        """``model`` rebuilds the network (``method.load_network``); the rest records the run."""
+        return {"model": self.model_cfg.to_dict(), "train": dataclasses.asdict(self.train_cfg),
+                "prep_seconds": self.prep_seconds,
+                "train_scenes": [s.name for s in self.scenes], "val_scenes": [s.name for s in self.val_scenes]}
+
+    def finish(self, model: AtlasNet, out_dir: Path) -> dict[str, Any]:
+        return {"prep_seconds": round(self.prep_seconds, 1)}
