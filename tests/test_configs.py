@@ -14,7 +14,7 @@ from livepose.core.scheduler import FilterConfig
 
 CONFIGS = Path(livepose.configs.__file__).parent
 # yaml files, plus the methods whose typed config is their ConfigStore node (MethodSpec.config: rgbd)
-METHOD_CONFIGS = sorted({p.stem for p in (CONFIGS / "method").glob("*.yaml")} | {"rgbd"})
+METHOD_CONFIGS = sorted({p.stem for p in (CONFIGS / "method").glob("*.yaml")} | {"rgbd", "atlas"})
 STRATEGY_CONFIGS = sorted(p.stem for p in (CONFIGS / "strategy").glob("*.yaml"))
 FILTER_CONFIGS = sorted(p.stem for p in (CONFIGS / "filter").glob("*.yaml"))
 
