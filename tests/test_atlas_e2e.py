@@ -135,8 +135,11 @@ def test_bad_settings_are_refused_naming_the_key_before_any_weights_load(overrid
     from livepose.core.plugins import get_method
 
     for config in ("run", "train"):
+        node = compose(config, ["method=atlas", override]).method
         with pytest.raises(ConfigError, match=message):
-            method_config(get_method("atlas"), compose(config, ["method=atlas", override]).method)
+            method_config(get_method("atlas"), node)
+    with pytest.raises(ConfigError, match=message):
+        get_method("atlas").build(node)  # the plugin's build checks a plain node the same way
 
 
 @pytest.mark.parametrize("override,key", [

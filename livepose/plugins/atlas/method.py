@@ -9,6 +9,7 @@ import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import MethodParts
+from livepose.core.validation import node_from_config
 from livepose.plugins.atlas.config import AtlasMethodConfig
 from livepose.plugins.atlas.model import AtlasConfig, AtlasNet
 from livepose.plugins.atlas.reconstruction import AtlasDeintegrator, AtlasIntegrator, AtlasReconstruction
@@ -63,8 +64,10 @@ def load_network(weights: Any, model_cfg: Optional[Mapping[str, Any]] = None) ->
     return net.eval(), info
 
 
-def build(cfg: AtlasMethodConfig) -> MethodParts:
-    """MethodParts for the checked ``method`` config (:class:`~livepose.plugins.atlas.config.AtlasMethodConfig`)."""
+def build(cfg: AtlasMethodConfig | Mapping[str, Any]) -> MethodParts:
+    """MethodParts from an :class:`~livepose.plugins.atlas.config.AtlasMethodConfig` (a mapping of its fields is checked into one)."""
+    if not isinstance(cfg, AtlasMethodConfig):
+        cfg = node_from_config(AtlasMethodConfig, cfg, "method", label="method=atlas")
     torch.set_num_threads(cfg.threads)
     net, info = load_network(cfg.weights, cfg.model)
     for p in net.parameters():
