@@ -3,6 +3,8 @@ typed config (AtlasMethodConfig) and its training recipe on the core's runner (t
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -203,3 +205,23 @@ def test_color_jitter_is_per_frame_bounded_and_off_without_parameters():
     assert torch.allclose(out[1], images[1])  # the second frame's parameters are the identity
     bright = jitter_colors(torch.full((1, 3, 2, 2), 250.0), (np.full((1, 3), 1.25), np.full((1, 1), 0.08), np.ones((1, 1))))
     assert float(bright.max()) == pytest.approx(255.0)  # clipped to the valid range
+
+
+def test_the_docs_table_lists_every_field_with_its_default():
+    """docs/atlas.md's configuration table is generated from the dataclasses; a new field or default must reach it."""
+    import json
+    from dataclasses import MISSING, fields
+    from pathlib import Path
+
+    from livepose.plugins.atlas.config import AtlasMethodConfig, AtlasTrainConfig
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "atlas.md").read_text()
+    rows = dict(re.findall(r"^\| `(method\.[\w.]+)` \| `([^`]*)` \|", text, flags=re.M))
+    expected = {}
+    for cls, prefix in ((AtlasMethodConfig, "method."), (AtlasTrainConfig, "method.train.")):
+        for f in fields(cls):
+            if f.name != "train":
+                value = f.default if f.default is not MISSING else f.default_factory()
+                expected[prefix + f.name] = "null" if value is None else (
+                    json.dumps(value) if isinstance(value, (bool, list)) else str(value))
+    assert rows == expected

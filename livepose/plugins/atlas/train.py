@@ -16,7 +16,6 @@ pre-processing, same nearest-pixel rule), but with float sums so gradients reach
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
