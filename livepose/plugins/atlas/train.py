@@ -26,6 +26,7 @@ import torch
 
 from livepose.core.errors import ConfigError
 from livepose.core.training.recipe import TrainContext, TrainRecipe
+from livepose.core.validation import node_from_config
 from livepose.plugins.atlas.config import AtlasMethodConfig, AtlasTrainConfig
 from livepose.plugins.atlas.model import REDUCED_MODEL, AtlasConfig, AtlasNet, tsdf_loss
 from livepose.plugins.atlas.reconstruction import feature_intrinsics, preprocess
@@ -255,7 +256,9 @@ class AtlasRecipe(TrainRecipe):
     bn_recalibration_batches = 0
 
     def setup(self, ctx: TrainContext) -> AtlasNet:
-        method: AtlasMethodConfig = ctx.method
+        method = ctx.method
+        if not isinstance(method, AtlasMethodConfig):  # a composed node (a caller other than livepose train)
+            method = node_from_config(AtlasMethodConfig, method, "method", label="method=atlas")
         self.train_cfg = method.train
         self.model_cfg = AtlasConfig.from_mapping(method.model or REDUCED_MODEL)
         net = AtlasNet(self.model_cfg)
