@@ -13,8 +13,9 @@ from livepose.core.config import compose
 from livepose.core.scheduler import FilterConfig
 
 CONFIGS = Path(livepose.configs.__file__).parent
-# yaml files, plus the methods whose typed config is their ConfigStore node (MethodSpec.config: rgbd)
-METHOD_CONFIGS = sorted({p.stem for p in (CONFIGS / "method").glob("*.yaml")} | {"rgbd", "atlas"})
+# yaml files, plus the methods whose typed config is their ConfigStore node (MethodSpec.config: every bundled one)
+METHOD_CONFIGS = sorted({p.stem for p in (CONFIGS / "method").glob("*.yaml")}
+                        | {name for name, reg in plugins.registry("method").items() if reg.spec.config is not None})
 STRATEGY_CONFIGS = sorted(p.stem for p in (CONFIGS / "strategy").glob("*.yaml"))
 FILTER_CONFIGS = sorted(p.stem for p in (CONFIGS / "filter").glob("*.yaml"))
 

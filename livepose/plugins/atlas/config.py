@@ -11,7 +11,7 @@ The network's own architecture is :class:`livepose.plugins.atlas.model.AtlasConf
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, List, Mapping, Optional
 
 from livepose.core.errors import ConfigError
@@ -96,8 +96,7 @@ class AtlasMethodConfig:
                                "the reduced model, model.REDUCED_MODEL). The official values are backbone_width 64, "
                                "backbone_layers [3,4,6,3], fpn_channels 256, channels [32,64,128,256], layers_down "
                                "[1,2,3,4], layers_up [3,2,1], voxel_size 0.04, image_size [640,480]")
-    train: AtlasTrainConfig = field(default_factory=AtlasTrainConfig,
-                                    metadata={"doc": "Atlas's own training keys (livepose train method=atlas)"})
+    train: AtlasTrainConfig = setting(AtlasTrainConfig, "Atlas's own training keys, read only by `livepose train method=atlas`")
 
     def __post_init__(self) -> None:
         _check_choice("method.store", self.store, STORE_MODES)
