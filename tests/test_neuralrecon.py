@@ -415,7 +415,7 @@ def test_misspelt_keys_and_wrong_types_fail_at_composition_naming_the_key(overri
 
 
 @pytest.mark.parametrize("override, message", [
-    ("+method.exact_site_removl=true", "method=neuralrecon: unknown key exact_site_removl; valid keys: empty_fragment"),
+    ("+method.exact_site_removl=true", "method=neuralrecon: unknown key exact_site_removl; valid keys: device, empty_fragment"),
     ("+method.model.n_voxx=32", "method.model: unknown key n_voxx; valid keys: alpha"),
     ("+method.train.chain_call=2", "method.train: unknown key chain_call; valid keys: chain_calls"),
     ("method.train.chain_calls=-1", "method.train.chain_calls: expected an integer >= 0, got -1"),

@@ -35,5 +35,8 @@ def register_methods():
             # (docs/neuralrecon.md)
             config=NeuralReconMethodConfig,  # method/neuralrecon in Hydra's ConfigStore: no yaml
             recipe=_recipe,  # livepose train method=neuralrecon (livepose.core.training.run_recipe)
+            # the networks and the scene's hidden state follow method.device; TSDF map to mesh, the
+            # live GT and the evaluation stay on the CPU (docs/neuralrecon.md, "On a GPU")
+            devices=("cpu", "cuda"),
         )
     ]

@@ -22,7 +22,7 @@ PIXEL_MEAN = (103.53, 116.28, 123.675)
 def normalise_image(images: torch.Tensor) -> torch.Tensor:
     """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float, mean subtracted (std 1)."""
     x = images.permute(0, 3, 1, 2).float()
-    mean = torch.tensor(PIXEL_MEAN, dtype=x.dtype).view(1, 3, 1, 1)
+    mean = torch.tensor(PIXEL_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     return x - mean
 
 

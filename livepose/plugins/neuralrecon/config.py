@@ -129,6 +129,7 @@ class NeuralReconMethodConfig:
                                                 "trained on static poses only (Table 2 row c)")
     untrained: bool = setting(False, "true: random weights (tests only)")
     threads: Optional[int] = setting(None, "torch threads at inference; null = leave as is", ge=1)
+    device: str = setting("cpu", "torch device of the networks: cpu | cuda | cuda:N (default: the run's device)")
     exact_site_removal: bool = setting(False, "true: record the sites each bundle's pass produced; a de-integration "
                                               "then deletes the sites no remaining bundle produced (exact) and G- "
                                               "rewrites the shared ones; false: G- alone (the paper). Training "

@@ -14,6 +14,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
+from livepose.core.device import resolve_device
 from livepose.core.errors import DataFormatError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
 from livepose.core.validation import node_from_config
@@ -39,11 +40,13 @@ class NeuralReconScene(Reconstruction):
         return extract_mesh(self.state, self.model.cfg.voxel_size)
 
     def state_dict(self) -> dict[str, Any]:
+        """Copies on the CPU, whatever ``method.device``: a session saved on a GPU loads on a CPU."""
         s = self.state
-        return {"hidden_coords": [c.clone() for c in s.hidden_coords], "hidden_feats": [f.clone() for f in s.hidden_feats],
-                "tsdf_coords": s.tsdf_coords.clone(), "tsdf_values": s.tsdf_values.clone(),
-                "site_counts": [c.clone() for c in s.site_counts], "tracked": s.tracked,
-                "bundle_sites": {k: [[t.clone() for t in rec] for rec in v] for k, v in s.bundle_sites.items()}}
+        cpu = _cpu_copy
+        return {"hidden_coords": [cpu(c) for c in s.hidden_coords], "hidden_feats": [cpu(f) for f in s.hidden_feats],
+                "tsdf_coords": cpu(s.tsdf_coords), "tsdf_values": cpu(s.tsdf_values),
+                "site_counts": [cpu(c) for c in s.site_counts], "tracked": s.tracked,
+                "bundle_sites": {k: [[cpu(t) for t in rec] for rec in v] for k, v in s.bundle_sites.items()}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         n = len(self.model.channels)
@@ -55,16 +58,23 @@ class NeuralReconScene(Reconstruction):
         counts = state.get("site_counts")  # absent in states saved before site bookkeeping
         if counts is not None and (len(counts) != n or any(len(c) != len(h) for c, h in zip(counts, state["hidden_coords"]))):
             raise DataFormatError("neuralrecon scene state: site_counts must hold one count per hidden site and level")
-        self.state = SceneState([torch.as_tensor(c).long() for c in state["hidden_coords"]],
-                                [torch.as_tensor(f).float() for f in state["hidden_feats"]],
-                                torch.as_tensor(state["tsdf_coords"]).long(), torch.as_tensor(state["tsdf_values"]).float(),
-                                site_counts=[torch.as_tensor(c).int() for c in counts] if counts is not None else [],
-                                bundle_sites={k: [[torch.as_tensor(t).long() for t in rec] for rec in v]
+        dev = self.model.device  # a state saved on another device is moved to the network's
+        self.state = SceneState([torch.as_tensor(c, device=dev).long() for c in state["hidden_coords"]],
+                                [torch.as_tensor(f, device=dev).float() for f in state["hidden_feats"]],
+                                torch.as_tensor(state["tsdf_coords"], device=dev).long(),
+                                torch.as_tensor(state["tsdf_values"], device=dev).float(),
+                                site_counts=[torch.as_tensor(c, device=dev).int() for c in counts] if counts is not None else [],
+                                bundle_sites={k: [[torch.as_tensor(t, device=dev).long() for t in rec] for rec in v]
                                               for k, v in dict(state.get("bundle_sites") or {}).items()},
                                 tracked=bool(state.get("tracked", False)))
 
     def memory_bytes(self) -> int:
         return self.state.memory_bytes()
+
+
+def _cpu_copy(t: torch.Tensor) -> torch.Tensor:
+    """A detached copy of ``t`` on the CPU (a copy on the CPU too: the saved state never aliases the live one)."""
+    return t.detach().to("cpu", copy=True)
 
 
 def _check_scene(reconstruction: Reconstruction) -> NeuralReconScene:
@@ -118,16 +128,17 @@ class NeuralReconDeintegrator(_FragmentRunner, Deintegrator):
         self._run(reconstruction, bundle)
 
 
-def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, Any]] = None) -> NeuralRecon:
-    """A NeuralRecon in eval mode from a livepose weights file (``final.pt`` of the training).
+def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, Any]] = None,
+               device: torch.device | str = "cpu") -> NeuralRecon:
+    """A NeuralRecon in eval mode on ``device`` from a livepose weights file (``final.pt`` of the training).
 
     The file's ``meta.model`` config gives the architecture; ``overrides`` (the method's
     ``model`` node) may change inference settings such as ``n_vox`` or ``thresholds``.
-    ``weights=None`` builds untrained weights (tests only).
+    ``weights=None`` builds untrained weights (tests only). The file is read on the CPU.
     """
     overrides = {k: v for k, v in dict(overrides or {}).items() if v is not None}
     if weights is None:
-        return NeuralRecon(NeuralReconConfig.from_mapping(overrides)).eval()
+        return NeuralRecon(NeuralReconConfig.from_mapping(overrides)).to(device).eval()
     from livepose.core.training import load_final_weights
 
     path = Path(weights)
@@ -139,7 +150,7 @@ def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, A
         model.load_state_dict(blob["state_dict"])
     except RuntimeError as exc:
         raise DataFormatError(f"{path}: weights do not fit the configured network: {exc}") from exc
-    return model.eval()
+    return model.to(device).eval()
 
 
 def weights_path(cfg: NeuralReconMethodConfig) -> Optional[Path]:
@@ -157,11 +168,12 @@ def build(cfg: NeuralReconMethodConfig | Mapping[str, Any]) -> MethodParts:
     """MethodParts from a :class:`~.config.NeuralReconMethodConfig` (a mapping of its fields is checked into one)."""
     if not isinstance(cfg, NeuralReconMethodConfig):
         cfg = node_from_config(NeuralReconMethodConfig, cfg, "method", label="method=neuralrecon")
+    device = resolve_device(cfg.device, "method.device")  # before the weights: a bad device fails first
     weights = weights_path(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     exact, empty = cfg.exact_site_removal, cfg.empty_fragment
-    model = load_model(weights, cfg.model.given())
+    model = load_model(weights, cfg.model.given(), device)
     deintegrator = NeuralReconDeintegrator(model, exact)
     integrator = NeuralReconIntegrator(model, exact, empty)
     return MethodParts(
@@ -172,5 +184,6 @@ def build(cfg: NeuralReconMethodConfig | Mapping[str, Any]) -> MethodParts:
                        "empty_fragments_integrate": integrator.empty_fragments,
                        "empty_fragments_deintegrate": deintegrator.empty_fragments},
         info={"integration": "non-linear (features)", "weights": str(weights) if weights else "untrained",
-              "model": model.cfg.to_dict(), "exact_site_removal": exact, "empty_fragment": empty},
+              "model": model.cfg.to_dict(), "exact_site_removal": exact, "empty_fragment": empty,
+              "device": str(device)},
     )

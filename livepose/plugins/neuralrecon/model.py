@@ -148,11 +148,21 @@ class SceneState:
         if len(self.site_counts) != len(self.hidden_coords) or any(
                 n.shape[0] != c.shape[0] for n, c in zip(self.site_counts, self.hidden_coords)):
             self.tracked = self.tracked and all(c.shape[0] == 0 for c in self.hidden_coords)
-            self.site_counts = [torch.zeros(c.shape[0], dtype=torch.int32) for c in self.hidden_coords]
+            self.site_counts = [torch.zeros(c.shape[0], dtype=torch.int32, device=c.device) for c in self.hidden_coords]
 
     @classmethod
-    def empty(cls, channels: list[int]) -> "SceneState":
-        return cls([torch.zeros(0, 3, dtype=torch.long) for _ in channels], [torch.zeros(0, c) for c in channels])
+    def empty(cls, channels: list[int], device: torch.device | str = "cpu") -> "SceneState":
+        """No site yet; every tensor on ``device`` (the network's: the state is its input and output)."""
+        return cls([torch.zeros(0, 3, dtype=torch.long, device=device) for _ in channels],
+                   [torch.zeros(0, c, device=device) for c in channels],
+                   torch.zeros(0, 3, dtype=torch.long, device=device), torch.zeros(0, device=device))
+
+    def to(self, device: torch.device | str) -> "SceneState":
+        """The same state with every tensor on ``device`` (no copy where it already is)."""
+        move = lambda ts: [t.to(device) for t in ts]  # noqa: E731
+        return SceneState(move(self.hidden_coords), move(self.hidden_feats), self.tsdf_coords.to(device),
+                          self.tsdf_values.to(device), move(self.site_counts),
+                          {k: [move(rec) for rec in v] for k, v in self.bundle_sites.items()}, self.tracked)
 
     def memory_bytes(self) -> int:
         ts = self.hidden_coords + self.hidden_feats + self.site_counts + [self.tsdf_coords, self.tsdf_values]
@@ -188,7 +198,7 @@ def level_loss(tsdf: torch.Tensor, occ: torch.Tensor, tsdf_gt: torch.Tensor, pos
     if n_all == 0:
         z = tsdf.sum() * 0
         return z, z
-    w = torch.tensor((n_all - n_pos) / n_pos * pos_weight if n_pos else 1.0)
+    w = torch.tensor((n_all - n_pos) / n_pos * pos_weight if n_pos else 1.0, device=occ.device)
     occ_loss = F.binary_cross_entropy_with_logits(occ, occ_gt.float(), pos_weight=w)
     if n_pos == 0:
         return occ_loss, tsdf.sum() * 0
@@ -245,15 +255,20 @@ class NeuralRecon(nn.Module):
     def channels(self) -> list[int]:
         return self.neucon_net.channels
 
+    @property
+    def device(self) -> torch.device:
+        """Where the network's weights are (``method.device``); a fragment pass computes there."""
+        return next(self.parameters()).device
+
     def new_state(self) -> SceneState:
-        return SceneState.empty(self.channels)
+        return SceneState.empty(self.channels, self.device)
 
     # ------------------------------------------------------------------ inputs
 
     def prepare_views(self, images: list[np.ndarray], intrinsics: list[np.ndarray]) -> tuple[torch.Tensor, np.ndarray]:
         """Resize RGB uint8 (H, W, 3) views to the network size; scale intrinsics to match.
 
-        Returns (V, h, w, 3) uint8 tensor and (V, 3, 3) intrinsics.
+        Returns (V, h, w, 3) uint8 tensor (on the CPU: :meth:`process_fragment` moves it) and (V, 3, 3) intrinsics.
         """
         w, h = self.cfg.image_width, self.cfg.image_height
         out, ks = [], []
@@ -322,24 +337,25 @@ class NeuralRecon(nn.Module):
                 state.tracked = False
             else:
                 record_new = []
-        feats2d = self.backbone2d(normalise_image(images))  # finest first
-        world_to_cam = torch.from_numpy(np.linalg.inv(poses)[:, :3, :]).float()
-        k_full = torch.from_numpy(np.asarray(intrinsics)).float()
-        origin_t = torch.from_numpy(origin).long()
+        dev = self.device  # images, cameras and the state meet the network there
+        feats2d = self.backbone2d(normalise_image(images.to(dev)))  # finest first
+        world_to_cam = torch.from_numpy(np.linalg.inv(poses)[:, :3, :]).float().to(dev)
+        k_full = torch.from_numpy(np.asarray(intrinsics)).float().to(dev)
+        origin_t = torch.from_numpy(origin).long().to(dev)
         total = None
         prev_local, prev_feat = None, None
-        final_coords = torch.zeros(0, 3, dtype=torch.long)
-        final_tsdf = torch.zeros(0)
+        final_coords = torch.zeros(0, 3, dtype=torch.long, device=dev)
+        final_tsdf = torch.zeros(0, device=dev)
         for i in range(N_LEVELS):
             interval = 2 ** (N_LEVELS - 1 - i)
             n_i = cfg.n_vox // interval
             level_voxel = cfg.voxel_size * interval
             # sites in finest-unit FBV-local coordinates (multiples of interval)
             if i == 0:
-                r = torch.arange(n_i) * interval
+                r = torch.arange(n_i, device=dev) * interval
                 local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
             else:
-                d = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)]) * interval
+                d = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], device=dev) * interval
                 local = (prev_local[:, None, :] + d[None]).reshape(-1, 3)
                 prev_feat = prev_feat.repeat_interleave(8, dim=0)
             fmap = feats2d[N_LEVELS - 1 - i]
@@ -358,10 +374,10 @@ class NeuralRecon(nn.Module):
             sites, inv = unique_coords(torch.cat([g_c[inside], level_coords]), return_inverse=True)
             n_g = int(inside.sum())
             g_n = state.site_counts[i]
-            counts = torch.zeros(sites.shape[0], dtype=torch.int32)
+            counts = torch.zeros(sites.shape[0], dtype=torch.int32, device=dev)
             counts[inv[:n_g]] = g_n[inside]
             if record_new is not None:
-                counts.index_add_(0, inv[n_g:], torch.ones(level_coords.shape[0], dtype=torch.int32))
+                counts.index_add_(0, inv[n_g:], torch.ones(level_coords.shape[0], dtype=torch.int32, device=dev))
                 record_new.append(encode(level_coords))
             h = x.new_zeros(sites.shape[0], x.shape[1])
             h[inv[:n_g]] = g_f[inside].to(h.dtype)
@@ -374,8 +390,8 @@ class NeuralRecon(nn.Module):
             occ = net.occ_preds[i](h_new)[:, 0]
             entry = {"coords": sites, "tsdf": tsdf, "occ": occ, "n_sites": int(sites.shape[0])}
             if gt is not None:
-                world = sites.double().numpy() * level_voxel
-                tsdf_gt = torch.from_numpy(np.asarray(gt(i, world), dtype=np.float32))
+                world = sites.double().cpu().numpy() * level_voxel  # the live GT is numpy, on the CPU
+                tsdf_gt = torch.from_numpy(np.asarray(gt(i, world), dtype=np.float32)).to(dev)
                 occ_l, tsdf_l = level_loss(tsdf, occ, tsdf_gt, cfg.pos_weight)
                 entry.update(occ_loss=float(occ_l.detach()), tsdf_loss=float(tsdf_l.detach()), tsdf_gt=tsdf_gt)
                 part = cfg.loss_weights[i] * (occ_l + tsdf_l)
@@ -384,7 +400,7 @@ class NeuralRecon(nn.Module):
             keep = occ > cfg.thresholds[i]
             if self.training and int(keep.sum()) > cfg.train_num_sample[i]:
                 idx = torch.nonzero(keep)[:, 0]
-                drop = idx[torch.randperm(idx.numel())[: idx.numel() - cfg.train_num_sample[i]]]
+                drop = idx[torch.randperm(idx.numel(), device=dev)[: idx.numel() - cfg.train_num_sample[i]]]
                 keep[drop] = False
             if not bool(keep.any()):
                 result.empty = True
@@ -450,12 +466,12 @@ def extract_mesh(state: SceneState, voxel_size: float):
 
     if state.tsdf_coords.shape[0] == 0:
         return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
-    c = state.tsdf_coords.numpy()
+    c = state.tsdf_coords.cpu().numpy()  # marching cubes is numpy / scikit-image, on the CPU
     lo = c.min(0) - 1
     dims = c.max(0) - lo + 2
     vol = np.ones(tuple(dims), dtype=np.float32)
     idx = c - lo
-    vol[idx[:, 0], idx[:, 1], idx[:, 2]] = np.clip(state.tsdf_values.numpy(), -1, 1)
+    vol[idx[:, 0], idx[:, 1], idx[:, 2]] = np.clip(state.tsdf_values.cpu().numpy(), -1, 1)
     if vol.min() >= 0 or vol.max() <= 0:
         return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
     verts, faces, _n, _v = measure.marching_cubes(vol, level=0)

@@ -45,7 +45,7 @@ def devoxelize(coarse: SparseTensor, points: torch.Tensor) -> torch.Tensor:
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                d = torch.tensor([dx, dy, dz])
+                d = torch.tensor([dx, dy, dz], device=points.device)
                 rows = index.query((base + d) * s)
                 w = torch.prod(torch.where(d.bool(), frac, 1 - frac), dim=1, keepdim=True)
                 w = torch.where(rows[:, None] >= 0, w, torch.zeros_like(w))

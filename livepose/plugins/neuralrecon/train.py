@@ -203,7 +203,7 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
         if res.loss is not None:
             losses.append(res.loss)
             figures[kind].append(float(res.loss.detach()))
-    loss = torch.stack(losses).mean() if losses else torch.zeros((), requires_grad=True)
+    loss = torch.stack(losses).mean() if losses else torch.zeros((), device=model.device, requires_grad=True)
     return loss, {f"loss_{k}": float(np.mean(v)) for k, v in figures.items() if v}
 
 
@@ -252,6 +252,9 @@ class NeuralReconRecipe(TrainRecipe):
     """
 
     export_dtype = "float16"  # the shipped files: half the size; loading casts back
+    #: the core moves the network to ``device``; an episode's images, cameras, scene state and
+    #: live GT reach it inside :meth:`NeuralRecon.process_fragment` (the GT fusion is numpy, on the CPU)
+    devices = ("cpu", "cuda")
     #: MNASNet's BatchNorm momentum is torchvision's 0.0003: after a few hundred CPU steps
     #: its running statistics are still near their initial values and eval mode predicted
     #: no occupancy at all (every logit < 0) until they were re-estimated on 24 fragments

@@ -1,0 +1,189 @@
+"""NeuralRecon's device path (``method.device``), tested on the CPU.
+
+No GPU here, so the device-agnostic code is checked two ways: the contract (spec, config,
+clear errors, a CPU-only saved state) and an audit that runs a whole fragment pass with
+torch's default device set to ``meta``: a tensor the method creates without naming the
+network's device is then a meta tensor, and mixing it with the network's CPU tensors
+fails. A tensor made from numpy (``torch.from_numpy``) is always on the CPU and is not
+caught that way; those are listed and moved by hand (docs/neuralrecon.md, "On a GPU").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from livepose.core.errors import ConfigError
+from livepose.core.interfaces import Bundle, Frame
+from livepose.core.nn import sparse as core_sparse
+from livepose.plugins.neuralrecon.method import NeuralReconScene, build
+from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
+
+SMALL = dict(image_width=64, image_height=64, n_vox=16, voxel_size=0.1, width=0.25, alpha=0.5)
+K64 = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without a GPU")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _bundle(bundle_id: int = 0, n: int = 3, seed: int = 0) -> Bundle:
+    rng = np.random.default_rng(seed)
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    poses[:, 0, 3] = np.linspace(0, 0.3, n)
+    frames = [Frame(i, rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), K64) for i in range(n)]
+    return Bundle(bundle_id, frames, poses)
+
+
+def _method_node(overrides: list[str], kind: str = "run"):
+    from livepose.core.config import compose
+    from livepose.core.method_config import method_config
+    from livepose.core.plugins import get_method
+
+    return method_config(get_method("neuralrecon"), compose(kind, ["method=neuralrecon", *overrides]).method)
+
+
+def _occupied_model(seed: int = 1) -> NeuralRecon:
+    """Small untrained weights whose occupancy heads keep every voxel, so every level and the TSDF map run."""
+    torch.manual_seed(seed)
+    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
+    with torch.no_grad():
+        for head in model.neucon_net.occ_preds:
+            head.bias.fill_(5.0)
+        for head in model.neucon_net.tsdf_preds:
+            head.weight.zero_()
+            head.bias.fill_(0.3)
+    return model
+
+
+def test_the_method_and_its_recipe_run_on_cpu_and_cuda():
+    from livepose.core.plugins import get_method
+    from livepose.plugins.neuralrecon.train import NeuralReconRecipe
+
+    assert get_method("neuralrecon").devices == ("cpu", "cuda")
+    assert NeuralReconRecipe.devices == ("cpu", "cuda")
+
+
+def test_method_device_follows_the_run_and_an_explicit_cpu_builds_there():
+    assert _method_node([]).device == "cpu"  # ${device}: run.yaml's cpu
+    assert _method_node(["device=cpu"], "train").device == "cpu"
+    cfg = _method_node(["method.device=cpu", "method.untrained=true", *(f"method.model.{k}={v}" for k, v in SMALL.items())])
+    parts = build(cfg)
+    assert parts.info["device"] == "cpu"
+    assert {p.device.type for p in parts.integrator.model.parameters()} == {"cpu"}
+    scene = parts.new_reconstruction()
+    parts.integrator.integrate(scene, _bundle())
+    assert scene.state.hidden_feats[0].device.type == "cpu"
+
+
+@NO_CUDA
+@pytest.mark.parametrize("override, key", [(["device=cuda"], "method.device"), (["method.device=cuda:1"], "method.device")])
+def test_cuda_without_a_gpu_is_a_clear_error_naming_the_key(override, key):
+    cfg = _method_node([*override, "method.untrained=true"])
+    with pytest.raises(ConfigError, match=rf"^{key}=cuda(:1)?: torch sees no CUDA GPU on this machine .*use {key}=cpu"):
+        build(cfg)
+    with pytest.raises(ConfigError, match=r"^method.device: expected cpu, cuda or cuda:N, got 'gpu'"):
+        build(_method_node(["method.device=gpu"]))
+
+
+@NO_CUDA
+def test_livepose_run_and_train_with_device_cuda_fail_before_any_work(tmp_path):
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+    from livepose.core.runner import run_online
+
+    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
+        run_online(compose("run", ["method=neuralrecon", "device=cuda", "max_frames=4"]), tmp_path / "run")
+    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
+        train_method(get_method("neuralrecon"),
+                     compose("train", ["method=neuralrecon", "device=cuda", f"out_dir={tmp_path / 'train'}"]))
+    assert not (tmp_path / "train" / "final.pt").exists()
+
+
+def test_the_saved_scene_state_holds_cpu_copies_only():
+    """The contract a GPU run relies on: a session saved on the GPU loads on a CPU (trivially CPU here)."""
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})
+    parts.integrator.model = parts.deintegrator.model = _occupied_model()
+    scene = NeuralReconScene(parts.integrator.model)
+    parts.integrator.integrate(scene, _bundle())
+    state = scene.state_dict()
+
+    def tensors(value):
+        if isinstance(value, torch.Tensor):
+            yield value
+        elif isinstance(value, dict):
+            for v in value.values():
+                yield from tensors(v)
+        elif isinstance(value, (list, tuple)):
+            for v in value:
+                yield from tensors(v)
+
+    found = list(tensors(state))
+    assert len(found) > 10 and all(t.device.type == "cpu" for t in found)
+    assert state["bundle_sites"] and state["tsdf_coords"].shape[0] > 0
+    # copies, not views of the live state: the next pass must not change what was saved
+    saved = state["tsdf_values"].clone()
+    scene.state.tsdf_values.add_(1.0)
+    assert torch.equal(state["tsdf_values"], saved)
+
+
+def _cpu_only(fn):
+    """``fn`` run with the CPU as torch's default device (see the core workaround below)."""
+    def wrapped(*args, **kwargs):
+        with torch.device("cpu"):
+            return fn(*args, **kwargs)
+    return wrapped
+
+
+@pytest.fixture
+def core_sparse_on_the_cpu(monkeypatch):
+    """Two tensors of ``livepose.core.nn.sparse`` are created without a device (core code, not this plugin's):
+    ``_offsets`` (the kernel offsets, ``torch.tensor(...)``) and ``CoordIndex.query`` on an empty index
+    (``torch.full(...)``). On a GPU both would land on the CPU; here they are pinned to the CPU, where the
+    audited network is, so that the audit below checks the plugin's own tensors."""
+    monkeypatch.setattr(core_sparse, "_offsets", _cpu_only(core_sparse._offsets))
+    monkeypatch.setattr(core_sparse.CoordIndex, "query", _cpu_only(core_sparse.CoordIndex.query))
+
+
+def _every_path_off_the_default_device():
+    """Integrate (keyed) twice, de-integrate one (G-, site release), save, load, mesh; then a training
+    step with the live-GT loss, backward included. All under ``torch.device("meta")``."""
+    model = _occupied_model()
+    parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})
+    parts.integrator.model = parts.deintegrator.model = model
+    with torch.device("meta"):
+        scene = NeuralReconScene(model)
+        parts.integrator.integrate(scene, _bundle(0))
+        parts.integrator.integrate(scene, _bundle(1, seed=1))
+        parts.deintegrator.deintegrate(scene, _bundle(0))
+        other = NeuralReconScene(model)
+        other.load_state_dict(scene.state_dict())
+        parts.integrator.integrate(other, _bundle(2, seed=2))
+        mesh = other.extract_mesh()
+        model.train()
+        images, ks = model.prepare_views([f.image for f in _bundle().frames], [K64] * 3)
+        res = model.process_fragment(model.new_state(), images, ks, _bundle().poses,
+                                     gt=lambda level, pts: np.where(pts[:, 2] < 0.5, -0.5, 1.0).astype(np.float32))
+        res.loss.backward()
+    assert sum(parts.deintegrator.deleted_sites) >= 0 and mesh.vertices.shape[1] == 3
+    assert res.loss.device.type == "cpu" and other.state.tsdf_coords.device.type == "cpu"
+    assert model.neucon_net.gru_fusion.fusion_nets[0].convz.net.weight.grad is not None
+
+
+def test_every_tensor_the_plugin_creates_is_on_the_networks_device(core_sparse_on_the_cpu):
+    _every_path_off_the_default_device()
+
+
+@pytest.mark.xfail(strict=True, raises=RuntimeError,
+                   reason="livepose/core/nn/sparse.py builds _offsets (and an empty CoordIndex's query) without a "
+                          "device: on a GPU the sparse convs mix CPU and CUDA tensors. Passing means core was "
+                          "fixed: drop this mark and the core_sparse_on_the_cpu fixture.")
+def test_core_sparse_convs_create_their_tensors_on_the_inputs_device():
+    _every_path_off_the_default_device()
