@@ -107,6 +107,22 @@ def test_livepose_run_and_train_with_device_cuda_fail_before_any_work(tmp_path):
     assert not (tmp_path / "train" / "final.pt").exists()
 
 
+def test_mixed_precision_training_is_refused_before_any_scene_is_prepared(tmp_path, monkeypatch):
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+    from livepose.plugins.neuralrecon import train as nr_train
+
+    def no_scene(*args, **kwargs):
+        raise AssertionError("a scene was prepared")
+
+    monkeypatch.setattr(nr_train, "_open", no_scene)
+    for amp in ("bf16", "fp16"):
+        with pytest.raises(ConfigError, match=rf"^optim.amp={amp}: method neuralrecon trains in float32 only"):
+            train_method(get_method("neuralrecon"), compose("train", ["method=neuralrecon", f"optim.amp={amp}",
+                                                                      f"out_dir={tmp_path / amp}"]))
+
+
 def test_the_saved_scene_state_holds_cpu_copies_only():
     """The contract a GPU run relies on: a session saved on the GPU loads on a CPU (trivially CPU here)."""
     parts = build({"name": "neuralrecon", "untrained": True, "model": SMALL, "exact_site_removal": True})

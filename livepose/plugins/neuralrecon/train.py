@@ -261,6 +261,13 @@ class NeuralReconRecipe(TrainRecipe):
     bn_recalibration_batches = 24
 
     def setup(self, ctx: TrainContext) -> NeuralRecon:
+        from livepose.core.config import get
+
+        amp = get(ctx.cfg, "optim.amp", "off")
+        if amp != "off":  # refused before any scene is prepared, not as a dtype error at the first step
+            raise ConfigError(f"optim.amp={amp}: method neuralrecon trains in float32 only (so does the original); "
+                              "livepose/core/nn/sparse.py's KernelMap.conv adds autocast's lower-precision "
+                              "products into float32 sums (index_add) and fails; use optim.amp=off")
         cfg: NeuralReconMethodConfig = ctx.method
         tcfg = cfg.train
         self.model_cfg = network_config(cfg)
