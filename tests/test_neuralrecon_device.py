@@ -16,7 +16,6 @@ import torch
 
 from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Bundle, Frame
-from livepose.core.nn import sparse as core_sparse
 from livepose.plugins.neuralrecon.method import NeuralReconScene, build
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
@@ -150,24 +149,6 @@ def test_the_saved_scene_state_holds_cpu_copies_only():
     assert torch.equal(state["tsdf_values"], saved)
 
 
-def _cpu_only(fn):
-    """``fn`` run with the CPU as torch's default device (see the core workaround below)."""
-    def wrapped(*args, **kwargs):
-        with torch.device("cpu"):
-            return fn(*args, **kwargs)
-    return wrapped
-
-
-@pytest.fixture
-def core_sparse_on_the_cpu(monkeypatch):
-    """Two tensors of ``livepose.core.nn.sparse`` are created without a device (core code, not this plugin's):
-    ``_offsets`` (the kernel offsets, ``torch.tensor(...)``) and ``CoordIndex.query`` on an empty index
-    (``torch.full(...)``). On a GPU both would land on the CPU; here they are pinned to the CPU, where the
-    audited network is, so that the audit below checks the plugin's own tensors."""
-    monkeypatch.setattr(core_sparse, "_offsets", _cpu_only(core_sparse._offsets))
-    monkeypatch.setattr(core_sparse.CoordIndex, "query", _cpu_only(core_sparse.CoordIndex.query))
-
-
 def _every_path_off_the_default_device():
     """Integrate (keyed) twice, de-integrate one (G-, site release), save, load, mesh; then a training
     step with the live-GT loss, backward included. All under ``torch.device("meta")``."""
@@ -193,13 +174,6 @@ def _every_path_off_the_default_device():
     assert model.neucon_net.gru_fusion.fusion_nets[0].convz.net.weight.grad is not None
 
 
-def test_every_tensor_the_plugin_creates_is_on_the_networks_device(core_sparse_on_the_cpu):
-    _every_path_off_the_default_device()
-
-
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="livepose/core/nn/sparse.py builds _offsets (and an empty CoordIndex's query) without a "
-                          "device: on a GPU the sparse convs mix CPU and CUDA tensors. Passing means core was "
-                          "fixed: drop this mark and the core_sparse_on_the_cpu fixture.")
-def test_core_sparse_convs_create_their_tensors_on_the_inputs_device():
+def test_every_tensor_the_plugin_and_the_core_sparse_convs_create_is_on_the_networks_device():
+    """Run under torch's default device ``meta``: any tensor made without naming a device would break the pass."""
     _every_path_off_the_default_device()

@@ -92,7 +92,7 @@ class CoordIndex:
     def query(self, coords: torch.Tensor) -> torch.Tensor:
         """(M, 3) -> (M,) int64 row of each coordinate in the indexed set, or -1."""
         if self.n == 0:
-            return torch.full((coords.shape[0],), -1, dtype=torch.long)
+            return torch.full((coords.shape[0],), -1, dtype=torch.long, device=coords.device)
         keys = encode(coords)
         pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=self.n - 1)
         found = self.sorted_keys[pos] == keys
@@ -125,10 +125,10 @@ class SparseTensor:
         return self.cache["index"]
 
 
-def _offsets(k: int, centred: bool) -> torch.Tensor:
-    """(k^3, 3) kernel offsets in (kx, ky, kz) weight order (z fastest, as ``view`` flattens)."""
+def _offsets(k: int, centred: bool, device: torch.device) -> torch.Tensor:
+    """(k^3, 3) kernel offsets in (kx, ky, kz) weight order (z fastest, as ``view`` flattens), on ``device`` (the sites')."""
     r = range(-(k // 2), k // 2 + 1) if centred else range(k)
-    return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.long)
+    return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.long, device=device)
 
 
 class KernelMap:
@@ -178,7 +178,7 @@ class KernelMap:
                 if hi > lo:
                     parts = torch.split(feats[cols[lo:hi]], self.per_offset[first:last])
                     products = [g @ weight_kio[first + i] for i, g in enumerate(parts) if g.shape[0]]
-                    out = out.index_add(0, rows[lo:hi], torch.cat(products))
+                    out = out.index_add(0, rows[lo:hi], torch.cat(products).to(out.dtype))  # autocast: bf16/fp16 products
                 first = last
             return out
         # im2col: one (rows, K * Cin) gather and one matmul, in row chunks of bounded size
@@ -246,7 +246,7 @@ class SparseConv3d(nn.Module):
             key = ("up", s)
             if key not in target.cache:
                 # fine site p reads coarse site p - offset*s_fine, the inverse of the down map
-                target.cache[key] = _kernel_map(x.index(), target.coords, -_offsets(2, False), target.stride)
+                target.cache[key] = _kernel_map(x.index(), target.coords, -_offsets(2, False, target.coords.device), target.stride)
             out = target.cache[key].conv(x.feats, self._kio())
             result = target.replace(out)
         elif self.stride == 2:
@@ -254,7 +254,7 @@ class SparseConv3d(nn.Module):
             if key not in x.cache:
                 parents = unique_coords(torch.div(x.coords, 2 * s, rounding_mode="floor") * (2 * s))
                 coarse = SparseTensor(parents, x.feats.new_zeros(0), 2 * s)
-                x.cache[key] = (coarse, _kernel_map(x.index(), parents, _offsets(2, False), s))
+                x.cache[key] = (coarse, _kernel_map(x.index(), parents, _offsets(2, False, parents.device), s))
             coarse, kmap = x.cache[key]
             out = kmap.conv(x.feats, self._kio())
             result = coarse.replace(out)
@@ -263,7 +263,7 @@ class SparseConv3d(nn.Module):
         else:
             key = ("sub", k, s)
             if key not in x.cache:
-                x.cache[key] = _kernel_map(x.index(), x.coords, _offsets(k, True), s)
+                x.cache[key] = _kernel_map(x.index(), x.coords, _offsets(k, True, x.coords.device), s)
             result = x.replace(x.cache[key].conv(x.feats, self._kio()))
         if self.bias is not None:
             result = result.replace(result.feats + self.bias)
