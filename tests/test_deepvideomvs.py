@@ -554,10 +554,13 @@ def _config_reference() -> str:
         return " and ".join(f"{op} {m[k]:g}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
                             if m.get(k) is not None)
 
+    def cell(text):  # a "|" inside a doc would end the table cell
+        return text.replace("|", "\\|")
+
     tables = []
     for cls, prefix in ((DeepVideoMVSConfig, "method."), (DeepVideoMVSTrainConfig, "method.train.")):
         rows = ["| key | default | range | meaning |", "|---|---|---|---|"]
-        rows += [f"| `{prefix}{f.name}` | {default(f)} | {bounds(f)} | {f.metadata.get('doc', '')} |" for f in fields(cls)]
+        rows += [f"| `{prefix}{f.name}` | {default(f)} | {bounds(f)} | {cell(f.metadata.get('doc', ''))} |" for f in fields(cls)]
         tables.append("\n".join(rows))
     return "\n\n".join(tables)
 
@@ -568,3 +571,97 @@ def test_docs_config_reference_matches_the_dataclass():
     docs = (Path(__file__).resolve().parents[1] / "docs" / "deepvideomvs.md").read_text()
     expected = _config_reference()
     assert expected in docs, "docs/deepvideomvs.md's configuration tables should read:\n\n" + expected
+
+
+# ----------------------------------------------------------------------------- the device (issue 18: the GPU path)
+
+
+def test_the_method_declares_cpu_and_cuda_and_method_device_follows_the_run():
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig
+
+    assert get_method("deepvideomvs").devices == ("cpu", "cuda") and DeepVideoMVSConfig().device == "cpu"
+    assert compose("run", ["method=deepvideomvs"]).method.device == "cpu"
+    assert compose("run", ["method=deepvideomvs", "device=cuda:1"]).method.device == "cuda:1"  # ${device}
+    assert compose("run", ["method=deepvideomvs", "device=cuda", "method.device=cpu"]).method.device == "cpu"
+
+
+def test_an_explicit_cpu_device_builds_the_network_on_the_cpu(tmp_path):
+    parts = _parts(tmp_path, device="cpu")
+    predictor = parts.new_reconstruction().store.predictor
+    assert parts.info["device"] == "cpu" and predictor.device == torch.device("cpu")
+    assert all(p.device.type == "cpu" for p in predictor.net.parameters())
+
+
+@pytest.mark.parametrize("override,message", [
+    ("device=cuda", r"device=cuda: torch sees no CUDA GPU on this machine .*; use device=cpu"),
+    ("method.device=cuda", r"method.device=cuda: torch sees no CUDA GPU on this machine .*; use method.device=cpu"),
+    ("method.device=gpu", r"method.device: expected cpu, cuda or cuda:N, got 'gpu'"),
+])
+def test_cuda_on_a_machine_without_a_gpu_is_a_clear_error_naming_the_key(tmp_path, override, message):
+    from livepose.core.config import compose
+    from livepose.core.runner import run_online
+
+    if "cuda" in override and torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    save_checkpoint(FusionNet(TINY), tmp_path / "tiny.pt", (64, 64))
+    cfg = compose("run", ["method=deepvideomvs", f"method.weights={tmp_path / 'tiny.pt'}", "dataset.n_frames=20", override])
+    with pytest.raises(ConfigError, match=message):
+        run_online(cfg, tmp_path / "run")
+
+
+def test_the_state_dict_of_a_reconstruction_holds_cpu_numpy_only(tmp_path):
+    """A session saved where FusionNet runs on a GPU must load on a CPU: no tensor (on any device) in the state."""
+    parts = _parts(tmp_path, device="cpu")
+    rec = parts.new_reconstruction()
+    parts.integrator.integrate(rec, _bundle(0, [0, 1, 2], [translation(0.12 * i) for i in range(3)]))
+    state = rec.state_dict()
+    assert state["recurrent"] is not None  # the LSTM state is in it, as numpy
+
+    def leaves(x):
+        if isinstance(x, dict):
+            for v in x.values():
+                yield from leaves(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                yield from leaves(v)
+        else:
+            yield x
+
+    found = list(leaves(state))
+    assert not [x for x in found if isinstance(x, torch.Tensor)]
+    assert any(isinstance(x, np.ndarray) for x in found)
+    other = _parts(tmp_path, device="cpu").new_reconstruction()
+    other.load_state_dict(state)
+    p = other.store.predictor
+    assert all(t.device == p.device for t in (*p.state, p.previous_depth, p.previous_pose))
+    assert torch.equal(p.state[0], rec.store.predictor.state[0])
+
+
+def test_every_tensor_the_method_makes_is_on_the_network_device(tmp_path):
+    """The device audit, on the CPU: torch's default device set to ``meta`` while the method works.
+
+    A tensor made without naming the network's device would be a meta tensor, and using it
+    with the network's CPU tensors, or bringing it back to numpy, fails; so this fails for
+    every place that would build a CPU tensor next to a network on a GPU. Covers F+ (with
+    measurement frames and the splatted previous depth), recomputation on update, the
+    multi-view filter, the plane-sweep baseline and a saved state loaded again.
+    """
+    parts = _parts(tmp_path, device="cpu", recompute_depth_on_update=True, depth_filter_rel=0.2)
+    rec = parts.new_reconstruction()
+    poses = [translation(0.12 * i) for i in range(4)]
+    k = small_k(48, 64)
+    frames = [plane_view(p, k, (48, 64), plane_z=1.5)[0] for p in poses]
+    baseline = DepthPredictor(FusionNet(TINY), (64, 64), with_baseline=True)
+    with torch.device("meta"):
+        parts.integrator.integrate(rec, _bundle(0, [0, 1, 2, 3], poses))
+        parts.deintegrator.deintegrate(rec, _bundle(0, [0, 1, 2, 3], poses))
+        parts.integrator.integrate(rec, _bundle(0, [0, 1, 2, 3], [p @ translation(y=0.03) for p in poses]))
+        other = parts.new_reconstruction()
+        other.load_state_dict(rec.state_dict())
+        predictions = [baseline.process(i, im, k, p)[1] for i, (im, p) in enumerate(zip(frames, poses))]
+    assert rec.store.predictions == 3 + 3  # three new keyframes, each recomputed once
+    assert all(np.isfinite(rec.store.depths[i].depth).all() for i in (1, 2, 3))
+    assert other.store.predictor.state[0].device.type == "cpu"
+    assert all(p.depth.dtype == np.float32 and p.baseline_depth.shape == (64, 64) for p in predictions[1:])

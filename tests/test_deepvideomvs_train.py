@@ -160,3 +160,51 @@ def test_shipped_weights_do_multi_view_stereo_and_beat_the_plane_sweep():
     assert np.corrcoef(gt_median, pred_median)[0, 1] > 0.5
     assert np.std(pred_median) > 0.25 * np.std(gt_median)
     assert mean_depth_errors(ours)["abs_rel"] < mean_depth_errors(sweep)["abs_rel"]
+
+
+def test_the_recipe_trains_on_cpu_and_cuda_and_cuda_without_a_gpu_is_a_clear_error(tmp_path):
+    import torch
+
+    from livepose.core.commands.train import train_method
+    from livepose.core.errors import ConfigError
+    from livepose.core.plugins import get_method
+    from livepose.plugins.deepvideomvs.train import FusionNetRecipe
+
+    assert FusionNetRecipe.devices == ("cpu", "cuda")
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    cfg = compose("train", ["method=deepvideomvs", *TINY_TRAIN, "data.train_scenes=[{name:synthetic,seed:11,n_frames:30}]",
+                            "optim.steps=1", "device=cuda", f"out_dir={tmp_path / 'run'}"])
+    with pytest.raises(ConfigError, match=r"device=cuda: torch sees no CUDA GPU on this machine"):
+        train_method(get_method("deepvideomvs"), cfg)
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_loss_and_the_validation_make_their_tensors_on_the_network_device(tmp_path):
+    """The training half of the device audit: loss (with backward) and validation under a ``meta`` default device.
+
+    The batch is drawn before (the core moves it); a tensor the loss or the validation's
+    online predictor made without naming the network's device would be a meta tensor and fail.
+    """
+    import numpy as np
+    import torch
+
+    from livepose.core.training import TrainContext
+    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig, DeepVideoMVSTrainConfig
+    from livepose.plugins.deepvideomvs.train import FusionNetRecipe
+
+    tcfg = DeepVideoMVSTrainConfig(model={"mnasnet_alpha": 0.25, "fpn_channels": 4, "hyper_channels": 2, "n_planes": 8},
+                                   image_size=[64, 64], sequence_length=3, batch_size=1, cost_volume_loss=0.25)
+    scene = {"name": "synthetic", "seed": 11, "n_frames": 30, "height": 48, "width": 64}
+    recipe = FusionNetRecipe()
+    torch.manual_seed(0)
+    net = recipe.setup(TrainContext(None, DeepVideoMVSConfig(train=tcfg), tmp_path, 0, torch.device("cpu"),
+                                    {"train_scenes": [scene], "val_scenes": [{**scene, "seed": 12}], "val_max_frames": 10}))
+    batch = next(recipe.batches("train", np.random.default_rng(0)))
+    with torch.device("meta"):
+        loss, figures = recipe.loss(net.train(), batch)
+        loss.backward()
+        metrics = recipe.validate(net)
+    assert loss.device.type == "cpu" and np.isfinite(float(loss.detach())) and np.isfinite(figures["cost_volume_ce"])
+    assert all(p.grad is None or p.grad.device.type == "cpu" for p in net.parameters())
+    assert metrics and all(np.isfinite(v) for v in metrics.values())

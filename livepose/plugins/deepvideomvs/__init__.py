@@ -34,5 +34,6 @@ def register_methods():
             needs_depth=False,
             config=DeepVideoMVSConfig,  # method/deepvideomvs in Hydra's ConfigStore: no yaml
             recipe=_recipe,  # livepose train method=deepvideomvs
+            devices=("cpu", "cuda"),  # FusionNet on method.device; the TSDF, the depth store and the buffer's poses on the CPU
         )
     ]

@@ -3,7 +3,8 @@
 Same planes and measurement frames as the network, no learning: the cost of a plane is
 the sum of absolute RGB differences to each warped measurement image, averaged over the
 measurement frames and box-filtered over a small window; each pixel takes the plane of
-least cost. Pixels no measurement frame sees keep depth 0 (invalid).
+least cost. Pixels no measurement frame sees keep depth 0 (invalid). Computed on the
+device of ``ref_image``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def plane_sweep_depth(
     planes: Sequence[float],
     window: int = 7,
 ) -> torch.Tensor:
-    """Winner-take-all depth (B, H, W) of the reference view.
+    """Winner-take-all depth (B, H, W) of the reference view, on ``ref_image``'s device.
 
     Args:
         ref_image, meas_images: (B, 3, H, W) images (any consistent normalisation).
@@ -40,7 +41,7 @@ def plane_sweep_depth(
     if not meas_images:
         raise ValueError("plane_sweep_depth needs at least one measurement image")
     b, _, h, w = ref_image.shape
-    total = torch.zeros(b, len(planes), h, w, dtype=ref_image.dtype)
+    total = torch.zeros(b, len(planes), h, w, dtype=ref_image.dtype, device=ref_image.device)
     seen = torch.zeros_like(total)
     ones = torch.ones_like(ref_image[:, :1])
     for image, pose in zip(meas_images, meas_poses):
@@ -58,6 +59,6 @@ def plane_sweep_depth(
         den = F.avg_pool2d(finite.to(filled.dtype), window, stride=1, padding=window // 2, count_include_pad=False)
         mean_cost = torch.where(den > 0.5, num / den.clamp(min=1e-6), torch.full_like(num, float("inf")))
     best = torch.argmin(mean_cost, dim=1)
-    depth = torch.as_tensor(np.asarray(planes, dtype=np.float32))[best]
+    depth = torch.as_tensor(np.asarray(planes, dtype=np.float32), device=best.device)[best]
     valid = torch.isfinite(mean_cost.min(dim=1).values)
     return torch.where(valid, depth, torch.zeros_like(depth))

@@ -101,6 +101,7 @@ class DeepVideoMVSConfig:
                                            "the truncation band only)")
     weight: float = setting(1.0, "weight of each keyframe's depth", gt=0)
     threads: Optional[int] = setting(None, "torch threads for inference (null = leave as is)", ge=1)
+    device: str = setting("cpu", "torch device of the networks: cpu | cuda | cuda:N (default: the run's device)")
     train: DeepVideoMVSTrainConfig = setting(DeepVideoMVSTrainConfig, "training settings, read only by `livepose train "
                                                                        "method=deepvideomvs`")
 

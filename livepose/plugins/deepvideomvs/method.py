@@ -19,6 +19,8 @@ networks it cost more completeness than it gained accuracy (docs/deepvideomvs.md
 
 The depth store is shared by every reconstruction the parts make, so ``from_scratch``
 rebuilds also reuse the depths instead of running the network again.
+FusionNet runs on ``method.device`` (``device=cuda`` moves it); the depth store, the TSDF
+and the keyframe poses stay on the CPU as numpy, each depth coming back as it is predicted.
 Poses are 4x4 camera-to-world (metres, OpenCV axes).
 """
 
@@ -32,6 +34,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
+from livepose.core.device import resolve_device
 from livepose.core.errors import ConfigError
 from livepose.core.interfaces import Bundle, Deintegrator, Integrator, MethodParts, Reconstruction
 from livepose.core.tsdf import TSDFVolume
@@ -158,7 +161,11 @@ class DepthStore:
 
 
 class DVMVSReconstruction(Reconstruction):
-    """The scene state: a TSDF volume, plus (shared) the per-keyframe depth store."""
+    """The scene state: a TSDF volume, plus (shared) the per-keyframe depth store.
+
+    ``state_dict`` holds numpy only (the LSTM state is copied off the network's device), so a
+    session saved on a GPU resumes on a CPU; ``load_state_dict`` puts it on the predictor's device.
+    """
 
     def __init__(self, volume: TSDFVolume, store: DepthStore) -> None:
         self.volume = volume
@@ -181,9 +188,8 @@ class DVMVSReconstruction(Reconstruction):
         buffer = [{"pose": e.pose, "index": e.item.index, "image": e.item.image} for e in p.buffer.buffer]
         recurrent = None
         if p.state is not None:
-            recurrent = {"hidden": p.state[0].numpy(), "cell": p.state[1].numpy(),
-                         "previous_depth": None if p.previous_depth is None else p.previous_depth.numpy(),
-                         "previous_pose": None if p.previous_pose is None else p.previous_pose.numpy()}
+            recurrent = {"hidden": _cpu_numpy(p.state[0]), "cell": _cpu_numpy(p.state[1]),
+                         "previous_depth": _cpu_numpy(p.previous_depth), "previous_pose": _cpu_numpy(p.previous_pose)}
         return {"volume": self.volume.state_dict(), "depths": depths,
                 "latest_pose": {int(k): v for k, v in self.store.latest_pose.items()},
                 "source_frames": {int(k): v for k, v in self.store.source_frames.items()},
@@ -208,9 +214,19 @@ class DVMVSReconstruction(Reconstruction):
         p.reset()
         rec = state.get("recurrent")
         if rec is not None:
-            p.state = (torch.as_tensor(rec["hidden"]), torch.as_tensor(rec["cell"]))
-            p.previous_depth = None if rec["previous_depth"] is None else torch.as_tensor(rec["previous_depth"])
-            p.previous_pose = None if rec["previous_pose"] is None else torch.as_tensor(rec["previous_pose"])
+            p.state = (_on(rec["hidden"], p.device), _on(rec["cell"], p.device))
+            p.previous_depth = _on(rec["previous_depth"], p.device)
+            p.previous_pose = _on(rec["previous_pose"], p.device)
+
+
+def _cpu_numpy(x: Optional[torch.Tensor]) -> Optional[np.ndarray]:
+    """A recurrent tensor as numpy on the CPU (a session saved on a GPU loads on a CPU); None stays None."""
+    return None if x is None else x.detach().cpu().numpy()
+
+
+def _on(x: Any, device: torch.device) -> Optional[torch.Tensor]:
+    """A saved recurrent array back as a tensor on the predictor's device; None stays None."""
+    return None if x is None else torch.as_tensor(x, device=device)
 
 
 def _entry(e: Mapping[str, Any], predictor: DepthPredictor, cls):
@@ -276,9 +292,11 @@ def load_network(cfg: DeepVideoMVSConfig) -> tuple[FusionNet, tuple[int, int], s
 
 def build(cfg: DeepVideoMVSConfig) -> MethodParts:
     """Build the deepvideomvs parts from the checked method config."""
+    device = resolve_device(cfg.device, "method.device")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     net, size, source = load_network(cfg)
+    net = net.to(device)  # the predictor computes where its network is
     buffer = {"buffer_size": cfg.buffer_size, "keyframe_pose_distance": cfg.keyframe_pose_distance,
               "optimal_t": cfg.optimal_t, "optimal_r": cfg.optimal_r, "lost_limit": cfg.lost_limit}
     store = DepthStore(DepthPredictor(net, size, cfg.n_measurement_frames, buffer),
@@ -301,6 +319,6 @@ def build(cfg: DeepVideoMVSConfig) -> MethodParts:
               "recompute_depth_on_update": cfg.recompute_depth_on_update, "voxel_size": cfg.voxel_size,
               "max_depth": cfg.max_depth, "depth_filter_rel": cfg.depth_filter_rel,
               "depth_filter_views": cfg.depth_filter_views, "carve_free_space": cfg.carve_free_space,
-              "measurement_poses": cfg.measurement_poses},
+              "measurement_poses": cfg.measurement_poses, "device": str(device)},
         stats=store.stats,
     )

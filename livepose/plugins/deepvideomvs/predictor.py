@@ -6,6 +6,11 @@ whose hidden state is warped by the previous prediction splatted into this view,
 and the decoder. Features of buffered keyframes are cached (they depend on the image
 only), so each keyframe's backbone runs once.
 
+The network's device (``method.device``) is where every tensor of this module lives:
+images, poses and intrinsics go there as they enter, the cached features and the LSTM
+state stay there, and a prediction comes back to the CPU as numpy (the depth store, the
+TSDF and the keyframe buffer's poses are numpy on the CPU).
+
 Poses are 4x4 camera-to-world (metres, OpenCV axes).
 """
 
@@ -57,15 +62,21 @@ class Prediction:
     baseline_depth: Optional[np.ndarray] = None
 
 
-def _t(x: np.ndarray) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x, dtype=np.float32))[None]
+def _t(x: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(1, ...) float32 tensor of ``x`` on ``device`` (a pose or intrinsics entering the network)."""
+    return torch.as_tensor(np.asarray(x, dtype=np.float32), device=device)[None]
+
+
+def _numpy(x: torch.Tensor) -> np.ndarray:
+    """``x`` as float32 numpy on the CPU, where a prediction meets the depth store and the TSDF."""
+    return x.detach().cpu().numpy().astype(np.float32)
 
 
 class DepthPredictor:
     """FusionNet over a stream of (image, K, pose) frames, with its recurrent state.
 
     Args:
-        net: the network (put in eval mode here).
+        net: the network (put in eval mode here); its device is the predictor's.
         image_size: (h, w) network input, multiples of 32.
         n_measurement_frames: measurement frames per keyframe (2).
         buffer: keyword arguments of :class:`KeyframeBuffer`.
@@ -78,6 +89,7 @@ class DepthPredictor:
         if h % 32 or w % 32 or h <= 0 or w <= 0:
             raise ValueError(f"FusionNet input size must be positive multiples of 32, got {h}x{w} (h x w)")
         self.net = net.eval()
+        self.device = next((p.device for p in net.parameters()), torch.device("cpu"))
         self.size = (h, w)
         self.n_measurement_frames = int(n_measurement_frames)
         self.buffer: KeyframeBuffer[BufferedKeyframe] = KeyframeBuffer(**(buffer or {}))
@@ -105,9 +117,13 @@ class DepthPredictor:
                 total += t.numel() * t.element_size()
         return int(total)
 
+    def _normalised(self, image: np.ndarray) -> torch.Tensor:
+        """(1, 3, h, w) ImageNet-normalised on the network's device, from an (h, w, 3) uint8 image."""
+        return self.net.normalise_image(torch.from_numpy(np.array(image))[None].to(self.device))
+
     @torch.no_grad()
     def features_half(self, image: np.ndarray) -> torch.Tensor:
-        return self.net.features(self.net.normalise_image(torch.from_numpy(np.array(image))[None]))[0]
+        return self.net.features(self._normalised(image))[0]
 
     def offer_lost(self, n_frames: int) -> bool:
         """Offer ``n_frames`` frames with a lost pose, as the original's loop would one by one.
@@ -136,26 +152,26 @@ class DepthPredictor:
                 self.tracking_lost_resets += 1
             return decision, None
         small, k = prepare_image(image, intrinsics, self.size)
-        norm = self.net.normalise_image(torch.from_numpy(np.array(small))[None])
+        norm = self._normalised(small)
         feats = self.net.features(norm)
         decision = self.buffer.try_new_keyframe(pose, BufferedKeyframe(int(index), small, feats[0]))
         if decision != KeyframeDecision.NEW:
             return decision, None
         measurements = self.buffer.best_measurement_frames(self.n_measurement_frames)
-        pose_t, k_t = _t(pose), _t(k)
+        pose_t, k_t = _t(pose, self.device), _t(k, self.device)
         depths, self.state = self.net.step(
             norm, pose_t, k_t,
-            [m.features_half for _, m in measurements], [_t(p) for p, _ in measurements],
+            [m.features_half for _, m in measurements], [_t(p, self.device) for p, _ in measurements],
             state=self.state, previous_pose=self.previous_pose, previous_depth=self.previous_depth, ref_features=feats,
         )
         self.previous_depth = depths[0][:, None]
         self.previous_pose = pose_t
-        pred = Prediction(int(index), depths[0][0].numpy().astype(np.float32), k, small, [m.index for _, m in measurements])
+        pred = Prediction(int(index), _numpy(depths[0][0]), k, small, [m.index for _, m in measurements])
         if self.with_baseline:
-            pred.baseline_depth = plane_sweep_depth(
-                norm, [self.net.normalise_image(torch.from_numpy(np.array(m.image))[None]) for _, m in measurements],
-                pose_t, [_t(p) for p, _ in measurements], k_t, self.net.planes.tolist(),
-            )[0].numpy()
+            pred.baseline_depth = _numpy(plane_sweep_depth(
+                norm, [self._normalised(m.image) for _, m in measurements],
+                pose_t, [_t(p, self.device) for p, _ in measurements], k_t, self.net.planes.tolist(),
+            )[0])
         return decision, pred
 
     @torch.no_grad()
@@ -166,8 +182,9 @@ class DepthPredictor:
         Used to recompute a keyframe's depth after a pose update. Returns (depth, K) at network size.
         """
         small, k = prepare_image(image, intrinsics, self.size)
-        norm = self.net.normalise_image(torch.from_numpy(np.array(small))[None])
+        norm = self._normalised(small)
         feats = self.net.features(norm)
         meas_feats = [self.features_half(prepare_image(im, kk, self.size)[0]) for im, kk, _ in measurements]
-        depths, _ = self.net.step(norm, _t(pose), _t(k), meas_feats, [_t(p) for _, _, p in measurements], ref_features=feats)
-        return depths[0][0].numpy().astype(np.float32), k
+        depths, _ = self.net.step(norm, _t(pose, self.device), _t(k, self.device), meas_feats,
+                                  [_t(p, self.device) for _, _, p in measurements], ref_features=feats)
+        return _numpy(depths[0][0]), k

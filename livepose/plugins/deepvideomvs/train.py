@@ -23,6 +23,9 @@ from the first steps, and the encoder-decoder then has something to read.
 Validation runs the online predictor (keyframe buffer, splatted previous depth) over
 held-out scenes and scores it, and the plane-sweep baseline on the same keyframes
 and measurement frames, with DeepVideoMVS's depth metrics.
+
+Device: the loss runs where the network is (its batch tensors moved there, by the core or
+here), and so does the validation's online predictor; the depth metrics are numpy on the CPU.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from livepose.core.device import to_device
 from livepose.core.training import TrainContext, TrainRecipe
 from livepose.core.training.data import SceneCache, open_scenes, scene_configs
 from livepose.core.training.metrics import depth_errors, mean_depth_errors
@@ -160,7 +164,11 @@ def cost_volume_loss(cost: torch.Tensor, gt: torch.Tensor, net: FusionNet) -> to
 
 
 def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
-    """Run the LSTM along each sampled keyframe run; the summed five-scale L1-inv, averaged over keyframes."""
+    """Run the LSTM along each sampled keyframe run; the summed five-scale L1-inv, averaged over keyframes.
+
+    The batch's tensors are moved to ``net``'s device first (nothing is copied when they are there).
+    """
+    batch = to_device(batch, next(net.parameters()).device)
     images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
     b, length = images.shape[:2]
     feats = net.features(images.flatten(0, 1))
@@ -235,7 +243,7 @@ class FusionNetRecipe(TrainRecipe):
     the online predictor scored on the validation scenes. Exported as float16 (the shipped file's size halves)."""
 
     export_dtype = "float16"
-    devices = ("cpu",)  # the online predictor of the validation feeds CPU tensors; cuda untried (no GPU here)
+    devices = ("cpu", "cuda")  # loss and validation compute on the network's device (fusionnet_loss, DepthPredictor)
     bn_recalibration_batches = 0  # optim.bn_recalibration_batches=50 trained the shipped network (docs/deepvideomvs.md)
 
     def setup(self, ctx: TrainContext) -> FusionNet:
