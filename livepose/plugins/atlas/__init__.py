@@ -33,5 +33,6 @@ def register_methods():
             z_up=True,
             config=AtlasMethodConfig,  # method/atlas in Hydra's ConfigStore: no yaml
             recipe=_recipe,  # livepose train method=atlas, run by livepose.core.training.run_recipe
+            devices=("cpu", "cuda"),  # the 2D/3D networks on method.device; feature sums, TSDF and evaluation on the CPU
         )
     ]

@@ -90,6 +90,7 @@ class AtlasMethodConfig:
                                                        "depth cap (the original)")
     frac_bits: int = setting(16, "fixed-point fractional bits of the stored feature sums (exact de-integration)", ge=0, le=40)
     threads: int = setting(1, "torch intra-op threads", ge=1)
+    device: str = setting("cpu", "torch device of the networks: cpu | cuda | cuda:N (default: the run's device)")
     # Any, not Optional[Dict[str, Any]]: OmegaConf cannot merge an override mapping into a typed dict node in struct
     # mode ("Key 'backbone_width' is not in struct"); __post_init__ checks it against model.AtlasConfig instead
     model: Any = setting(None, "architecture (model.AtlasConfig fields); null = take it from the weights file (training: "

@@ -7,6 +7,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
+from livepose.core.device import resolve_device
 from livepose.core.errors import ConfigError, DataFormatError
 from livepose.core.interfaces import MethodParts
 from livepose.core.validation import node_from_config
@@ -68,10 +69,12 @@ def build(cfg: AtlasMethodConfig | Mapping[str, Any]) -> MethodParts:
     """MethodParts from an :class:`~livepose.plugins.atlas.config.AtlasMethodConfig` (a mapping of its fields is checked into one)."""
     if not isinstance(cfg, AtlasMethodConfig):
         cfg = node_from_config(AtlasMethodConfig, cfg, "method", label="method=atlas")
+    device = resolve_device(cfg.device, "method.device")  # before any weights load: a missing GPU fails first
     torch.set_num_threads(cfg.threads)
     net, info = load_network(cfg.weights, cfg.model)
     for p in net.parameters():
         p.requires_grad_(False)
+    net.to(device)  # the 2D and 3D networks; the feature sums, the TSDF blocks and the state stay on the CPU
     settings = {"store": cfg.store, "margin_blocks": cfg.margin_blocks, "context_blocks": cfg.context_blocks,
                 "block_size": cfg.block_size, "frac_bits": cfg.frac_bits, "reprediction": cfg.reprediction,
                 "max_depth": cfg.max_depth, "volume_bounds": cfg.volume_bounds}
@@ -84,7 +87,7 @@ def build(cfg: AtlasMethodConfig | Mapping[str, Any]) -> MethodParts:
         new_reconstruction=new_reconstruction,
         integrator=AtlasIntegrator(),
         deintegrator=AtlasDeintegrator(),
-        info={"integration": "linear (features)", "store": cfg.store, "voxel_size": net.cfg.voxel_size,
+        info={"integration": "linear (features)", "store": cfg.store, "voxel_size": net.cfg.voxel_size, "device": str(device),
               "reprediction": cfg.reprediction,
               "max_depth": cfg.max_depth if cfg.max_depth is not None else net.cfg.max_depth,
               "volume_bounds": cfg.volume_bounds,

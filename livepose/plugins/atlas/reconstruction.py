@@ -9,6 +9,11 @@ The scene state holds
   nothing and recomputes them from the bundle's images (time for memory);
 - the scene TSDF at the finest head, in blocks, re-predicted after each event only
   around the blocks whose features changed.
+
+Devices: the 2D and 3D networks run on the device of ``net`` (``method.device``); what
+they read is moved there and what they return comes back to the CPU at once. The integer
+feature sums, the feature cache, the TSDF blocks and so the state stay on the CPU:
+quantisation is exact in float64 on either side, integer sums are the same anywhere.
 """
 
 from __future__ import annotations
@@ -104,6 +109,7 @@ class AtlasReconstruction(Reconstruction):
             raise ConfigError("method.margin_blocks / method.context_blocks: expected non-negative block counts")
         self.net = net
         self.cfg = net.cfg
+        self.device = next((p.device for p in net.parameters()), torch.device("cpu"))  # where the networks run
         self.store = store
         self.margin_blocks = int(margin_blocks)
         self.context_blocks = int(context_blocks)
@@ -120,12 +126,14 @@ class AtlasReconstruction(Reconstruction):
         """Fixed-point feature map (C, h, w) int64 and feature-resolution K of a frame.
 
         With ``store=features`` the map is computed once and kept; ``store=images``
-        recomputes it each time (deterministic on a given machine and thread count).
+        recomputes it each time (deterministic on a given machine, thread count and
+        device). The image is pre-processed on the CPU, the 2D network runs on
+        ``self.device``, and the map is quantised on the CPU (the cache stays there).
         """
         image, k = preprocess(frame, self.cfg.image_size)
         cached = self.feature_cache.get(frame.index)
         if cached is None:
-            feats = self.net.features2d(image)[0]
+            feats = self.net.features2d(image.to(self.device))[0].cpu()
             cached = self.volume.quantize(feats)
             if self.store == "features":
                 self.feature_cache[frame.index] = cached
@@ -187,7 +195,7 @@ class AtlasReconstruction(Reconstruction):
         hi = arr.max(axis=0) + self.context_blocks
         dims = hi - lo + 1
         mean, counts = self.volume.dense(lo, dims)
-        tsdf = self.net.forward3d(mean[None])[-1][0, 0]
+        tsdf = self._predict_tsdf(mean)
         tsdf = torch.where(counts > 0, tsdf, torch.ones_like(tsdf)).numpy()
         b = self.block_size
         for key in write:
@@ -201,8 +209,13 @@ class AtlasReconstruction(Reconstruction):
         each readout); returns the dense TSDF (X, Y, Z) with block origin ``self.block_bounds()[0]``."""
         lo, dims = self.block_bounds()
         mean, counts = self.volume.dense(lo, dims)
-        tsdf = self.net.forward3d(mean[None])[-1][0, 0]
+        tsdf = self._predict_tsdf(mean)
         return torch.where(counts > 0, tsdf, torch.ones_like(tsdf)).numpy()
+
+    def _predict_tsdf(self, mean: torch.Tensor) -> torch.Tensor:
+        """Finest-head TSDF (X, Y, Z) float32 on the CPU of a mean feature box (C, X, Y, Z) (CPU),
+        the 3D network run on ``self.device``."""
+        return self.net.forward3d(mean[None].to(self.device))[-1][0, 0].cpu()
 
     def block_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         keys = self.volume.blocks()
@@ -270,7 +283,7 @@ class AtlasReconstruction(Reconstruction):
                 raise DataFormatError(f"atlas reconstruction state: missing field {name!r}")
         self.volume.load_state_dict(state["volume"])
         self.volume.dirty = {tuple(k) for k in state.get("dirty", [])}
-        self.feature_cache = {int(k): torch.as_tensor(v) for k, v in state["feature_cache"].items()}
+        self.feature_cache = {int(k): torch.as_tensor(v).cpu() for k, v in state["feature_cache"].items()}
         self.tsdf_blocks = {tuple(k): np.asarray(v, np.float32) for k, v in state["tsdf_blocks"].items()}
 
     def memory_bytes(self) -> int:

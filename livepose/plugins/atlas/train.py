@@ -163,22 +163,27 @@ def backproject_dense(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Differentiable Atlas back-projection of a few frames into a dense crop.
 
-    images (N, 3, h, w); crop_lo (3,) fine voxel index of the crop's voxel (0, 0, 0).
-    Returns the mean features (C, X, Y, Z) and the counts (X, Y, Z).
+    images (N, 3, h, w) on the network's device; crop_lo (3,) fine voxel index of the
+    crop's voxel (0, 0, 0). Which voxel sees which pixel is computed on the CPU in float64
+    (:func:`backproject_frame`, the same rule as inference) and the indices are moved to
+    the network's device; the sums are float32 there even under autocast (``optim.amp``:
+    the 2D net's fp16 / bf16 features are summed in float32).
+    Returns the mean features (C, X, Y, Z) float32 and the counts (X, Y, Z), on that device.
     """
     cfg = net.cfg
     feats = net.features2d(images)  # (N, C, h/4, w/4)
     n, c, h, w = feats.shape
+    device = feats.device
     dims = [int(v) for v in crop_dims]
     total = dims[0] * dims[1] * dims[2]
-    sums = feats.new_zeros((c, total))
-    counts = torch.zeros(total, dtype=torch.float32)
+    sums = torch.zeros((c, total), dtype=torch.float32, device=device)
+    counts = torch.zeros(total, dtype=torch.float32, device=device)
     for i in range(n):
         lo = np.asarray(crop_lo, dtype=np.int64)
         ijk, pix = backproject_frame((h, w), k_feat, poses[i], cfg.voxel_size, cfg.max_depth, (lo, lo + np.array(dims) - 1))
         rel = ijk - torch.as_tensor(lo)
-        lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
-        sums = sums.index_add(1, lin, feats[i].reshape(c, h * w)[:, pix])
+        lin = ((rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]).to(device)
+        sums = sums.index_add(1, lin, feats[i].reshape(c, h * w)[:, pix.to(device)].to(torch.float32))
         counts.index_add_(0, lin, torch.ones_like(lin, dtype=torch.float32))
     mean = sums / counts.clamp(min=1)
     return mean.view(c, *dims), counts.view(*dims)
@@ -217,16 +222,21 @@ def jitter_colors(images: torch.Tensor, color: Optional[tuple[np.ndarray, np.nda
     """(N, 3, h, w) RGB 0..255 with per-frame channel gain (N, 3), bias (N, 1) and gamma (N, 1) applied."""
     if color is None:
         return images
-    gain, bias, gamma = (torch.as_tensor(c, dtype=images.dtype)[:, :, None, None] for c in color)
+    gain, bias, gamma = (torch.as_tensor(c, dtype=images.dtype, device=images.device)[:, :, None, None] for c in color)
     x = (images / 255.0 * gain + bias).clamp(0.0, 1.0) ** gamma
     return x * 255.0
 
 
 def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-    """Atlas loss of one sample (see :func:`livepose.plugins.atlas.model.tsdf_loss`)."""
+    """Atlas loss of one sample (see :func:`livepose.plugins.atlas.model.tsdf_loss`).
+
+    The batch holds a :class:`SceneData` (CPU tensors) and numpy indices, which the core
+    does not move: the sample's images and GT crops are moved to the network's device here.
+    """
+    device = next(net.parameters()).device
     scene: SceneData = batch["scene"]
     idx, lo, dims = batch["frames"], batch["lo"], batch["dims"]
-    images = jitter_colors(scene.images[idx], batch.get("color"))
+    images = jitter_colors(scene.images[idx].to(device), batch.get("color"))
     mean, counts = backproject_dense(net, images, scene.k_feat, scene.poses[idx], scene.origin + lo, dims)
     preds = net.forward3d(mean[None])
     targets, masks, valid = [], [], []
@@ -235,8 +245,8 @@ def sample_loss(net: AtlasNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, 
     for s in range(n_scales):
         f = 2 ** (n_scales - 1 - s)
         sl = tuple(slice(int(lo[d]) // f, (int(lo[d]) + int(dims[d])) // f) for d in range(3))
-        targets.append(scene.tsdf[s][sl][None, None])
-        masks.append(scene.observed[s][sl][None, None])
+        targets.append(scene.tsdf[s][sl][None, None].to(device))
+        masks.append(scene.observed[s][sl][None, None].to(device))
         valid.append(torch.nn.functional.max_pool3d(seen, f) > 0 if f > 1 else seen > 0)
     loss, per_scale = tsdf_loss(preds, targets, masks, balance=bool(batch.get("balance", False)),
                                 valid=valid if batch.get("mask_unseen", False) else None)
@@ -254,6 +264,10 @@ class AtlasRecipe(TrainRecipe):
 
     export_dtype = "float32"
     bn_recalibration_batches = 0
+    #: ``livepose train device=cuda``: the networks, the differentiable back-projection's sums
+    #: and the loss run on the model's device; the GT grids and the voxel/pixel indices are built
+    #: on the CPU and moved per sample (:func:`sample_loss`)
+    devices = ("cpu", "cuda")
 
     def setup(self, ctx: TrainContext) -> AtlasNet:
         method = ctx.method
