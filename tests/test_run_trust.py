@@ -336,3 +336,11 @@ def test_a_refused_attempt_leaves_the_folders_hydra_config_describing_its_result
     assert cli.main(["run", *TINY, "filter.update_threshold_m=0.3", "overwrite=true", f"hydra.run.dir={out}"]) == 0
     assert OmegaConf.load(out / ".hydra" / "config.yaml").filter.update_threshold_m == 0.3
     assert json.loads((out / "metrics.json").read_text())["fingerprint_inputs"]["filter.update_threshold_m"] == 0.3
+
+
+def test_where_the_networks_compute_is_not_part_of_the_fingerprint():
+    from livepose.core.provenance import result_inputs
+
+    a = result_inputs({"device": "cpu", "method": {"name": "m", "device": "cpu", "voxel_size": 0.04}})
+    b = result_inputs({"device": "cuda", "method": {"name": "m", "device": "cuda:1", "voxel_size": 0.04}})
+    assert a == b == {"method.name": "m", "method.voxel_size": 0.04}

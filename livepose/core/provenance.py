@@ -36,13 +36,14 @@ __all__ = [
     "code_version",
 ]
 
-#: top-level run keys that do not change what a run computes
+#: top-level run keys that do not change what a run computes (``device``, like ``threads``, says where it is
+#: computed: a GPU's float rounding differs from a CPU's as one thread count's from another's)
 NON_RESULT_KEYS = frozenset({"hydra", "resume", "checkpoint_every", "save_meshes", "warmup", "overwrite", "threads",
-                             "viewer"})
-#: keys of a group node that do not change what a run computes (threads, workers, caches, training settings)
+                             "viewer", "device"})
+#: keys of a group node that do not change what a run computes (threads, devices, workers, caches, training settings)
 NON_RESULT_NODE_KEYS: Mapping[str, frozenset] = {
     "eval": frozenset({"workers", "depth_cache_mb"}),
-    "method": frozenset({"threads", "train"}),
+    "method": frozenset({"threads", "device", "train"}),
 }
 
 
