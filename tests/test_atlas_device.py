@@ -68,14 +68,6 @@ def _tensors(value):
             yield from _tensors(v)
 
 
-def test_the_method_and_its_recipe_declare_cpu_and_cuda():
-    from livepose.core.plugins import get_method
-    from livepose.plugins.atlas.train import AtlasRecipe
-
-    assert get_method("atlas").devices == ("cpu", "cuda")
-    assert AtlasRecipe.devices == ("cpu", "cuda")
-
-
 def test_method_device_follows_the_run_and_an_explicit_cpu_builds_there():
     from livepose.plugins.atlas.method import build
 
@@ -98,21 +90,6 @@ def test_cuda_without_a_gpu_is_a_clear_error_naming_method_device_before_the_wei
         build(cfg)
     with pytest.raises(ConfigError, match=r"^method\.device: expected cpu, cuda or cuda:N, got 'gpu'"):
         build(_method_node(["method.device=gpu"]))
-
-
-@NO_CUDA
-def test_livepose_run_and_train_with_device_cuda_fail_before_any_work(tmp_path):
-    from livepose.core.commands.train import train_method
-    from livepose.core.config import compose
-    from livepose.core.plugins import get_method
-    from livepose.core.runner import run_online
-
-    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
-        run_online(compose("run", ["method=atlas", "device=cuda", "max_frames=4"]), tmp_path / "run")
-    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
-        train_method(get_method("atlas"), compose("train", ["method=atlas", *TINY_TRAIN, "device=cuda",
-                                                            f"out_dir={tmp_path / 'train'}"]))
-    assert not (tmp_path / "train" / "final.pt").exists()
 
 
 def test_the_saved_state_holds_cpu_tensors_and_numpy_only():

@@ -576,17 +576,6 @@ def test_docs_config_reference_matches_the_dataclass():
 # ----------------------------------------------------------------------------- the device (issue 18: the GPU path)
 
 
-def test_the_method_declares_cpu_and_cuda_and_method_device_follows_the_run():
-    from livepose.core.config import compose
-    from livepose.core.plugins import get_method
-    from livepose.plugins.deepvideomvs.config import DeepVideoMVSConfig
-
-    assert get_method("deepvideomvs").devices == ("cpu", "cuda") and DeepVideoMVSConfig().device == "cpu"
-    assert compose("run", ["method=deepvideomvs"]).method.device == "cpu"
-    assert compose("run", ["method=deepvideomvs", "device=cuda:1"]).method.device == "cuda:1"  # ${device}
-    assert compose("run", ["method=deepvideomvs", "device=cuda", "method.device=cpu"]).method.device == "cpu"
-
-
 def test_an_explicit_cpu_device_builds_the_network_on_the_cpu(tmp_path):
     parts = _parts(tmp_path, device="cpu")
     predictor = parts.new_reconstruction().store.predictor

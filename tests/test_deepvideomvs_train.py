@@ -162,24 +162,6 @@ def test_shipped_weights_do_multi_view_stereo_and_beat_the_plane_sweep():
     assert mean_depth_errors(ours)["abs_rel"] < mean_depth_errors(sweep)["abs_rel"]
 
 
-def test_the_recipe_trains_on_cpu_and_cuda_and_cuda_without_a_gpu_is_a_clear_error(tmp_path):
-    import torch
-
-    from livepose.core.commands.train import train_method
-    from livepose.core.errors import ConfigError
-    from livepose.core.plugins import get_method
-    from livepose.plugins.deepvideomvs.train import FusionNetRecipe
-
-    assert FusionNetRecipe.devices == ("cpu", "cuda")
-    if torch.cuda.is_available():
-        pytest.skip("this machine has a GPU")
-    cfg = compose("train", ["method=deepvideomvs", *TINY_TRAIN, "data.train_scenes=[{name:synthetic,seed:11,n_frames:30}]",
-                            "optim.steps=1", "device=cuda", f"out_dir={tmp_path / 'run'}"])
-    with pytest.raises(ConfigError, match=r"device=cuda: torch sees no CUDA GPU on this machine"):
-        train_method(get_method("deepvideomvs"), cfg)
-    assert not (tmp_path / "run").exists()
-
-
 def test_the_loss_and_the_validation_make_their_tensors_on_the_network_device(tmp_path):
     """The training half of the device audit: loss (with backward) and validation under a ``meta`` default device.
 

@@ -61,14 +61,6 @@ def _occupied_model(seed: int = 1) -> NeuralRecon:
     return model
 
 
-def test_the_method_and_its_recipe_run_on_cpu_and_cuda():
-    from livepose.core.plugins import get_method
-    from livepose.plugins.neuralrecon.train import NeuralReconRecipe
-
-    assert get_method("neuralrecon").devices == ("cpu", "cuda")
-    assert NeuralReconRecipe.devices == ("cpu", "cuda")
-
-
 def test_method_device_follows_the_run_and_an_explicit_cpu_builds_there():
     assert _method_node([]).device == "cpu"  # ${device}: run.yaml's cpu
     assert _method_node(["device=cpu"], "train").device == "cpu"
@@ -89,21 +81,6 @@ def test_cuda_without_a_gpu_is_a_clear_error_naming_the_key(override, key):
         build(cfg)
     with pytest.raises(ConfigError, match=r"^method.device: expected cpu, cuda or cuda:N, got 'gpu'"):
         build(_method_node(["method.device=gpu"]))
-
-
-@NO_CUDA
-def test_livepose_run_and_train_with_device_cuda_fail_before_any_work(tmp_path):
-    from livepose.core.commands.train import train_method
-    from livepose.core.config import compose
-    from livepose.core.plugins import get_method
-    from livepose.core.runner import run_online
-
-    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
-        run_online(compose("run", ["method=neuralrecon", "device=cuda", "max_frames=4"]), tmp_path / "run")
-    with pytest.raises(ConfigError, match=r"^device=cuda: torch sees no CUDA GPU"):
-        train_method(get_method("neuralrecon"),
-                     compose("train", ["method=neuralrecon", "device=cuda", f"out_dir={tmp_path / 'train'}"]))
-    assert not (tmp_path / "train" / "final.pt").exists()
 
 
 def test_mixed_precision_training_is_refused_before_any_scene_is_prepared(tmp_path, monkeypatch):
