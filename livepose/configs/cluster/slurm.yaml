@@ -16,7 +16,7 @@ hydra:
     timeout_min: 240             # per job: time one scene first (docs/running_the_benchmark.md, section 3)
     cpus_per_task: ${threads}
     mem_gb: 16
-    gpus_per_node: 0             # no bundled method runs on a GPU yet (device=cpu)
+    gpus_per_node: 0             # 1 with device=cuda for the learned methods (their networks on the GPU; docs/performance.md)
     tasks_per_node: 1
     nodes: 1
     array_parallelism: 64        # tasks of the array running at once
