@@ -174,11 +174,31 @@ def run_recipe(recipe: TrainRecipe, cfg: Any, method_config: Any, method: str) -
         raise ConfigError(f"device={get(cfg, 'device')}: method {method}'s training recipe runs on "
                           f"{' or '.join(recipe.devices)} only (TrainRecipe.devices); use device=cpu")
     out_dir = training_out_dir(cfg, method)
+    _check_export_target(get(cfg, "export", None), out_dir)
     torch.set_num_threads(fit_cfg.threads)
     seed_everything(fit_cfg.seed)  # before setup: the network's initial weights follow the seed
     ctx = TrainContext(cfg, method_config, out_dir, fit_cfg.seed, device, dict(to_plain(get(cfg, "data")) or {}))
     with frame_budget(get(cfg, "data.cache_mb", None)):
         return _train(recipe, cfg, ctx, fit_cfg, device, out_dir, method)
+
+
+def _check_export_target(export: Any, out_dir: Path) -> None:
+    """``export=`` must name a file that is not the run folder's own (checked before any step).
+
+    WHY: ``export=out_dir/final.pt`` overwrote the float32 weights with the (float16) copy and
+    ``out_dir/checkpoint.pt`` the resumable checkpoint; a folder failed only after the training.
+    """
+    from livepose.core.training.harness import CHECKPOINT_NAME, FINAL_NAME, HISTORY_NAME
+
+    if not export:
+        return
+    dest = Path(str(export)).resolve()
+    run = out_dir.resolve()
+    if dest == run or (dest.parent == run and dest.name in (FINAL_NAME, CHECKPOINT_NAME, HISTORY_NAME)):
+        raise ConfigError(f"export={export}: that is the run folder {out_dir} or one of its own files "
+                          f"({FINAL_NAME}, {CHECKPOINT_NAME}, {HISTORY_NAME}); export to another file")
+    if dest.is_dir():
+        raise ConfigError(f"export={export}: is a folder; export names the weights file to write (e.g. {Path(str(export)) / 'weights.pt'})")
 
 
 def _train(recipe: TrainRecipe, cfg: Any, ctx: TrainContext, fit_cfg: Any, device: torch.device, out_dir: Path,

@@ -1,0 +1,32 @@
+"""Red-team review findings on the core-owned training (export targets, copies to the CPU, resume exactness)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from livepose.core.errors import ConfigError
+from livepose.core.training import load_final_weights, run_recipe
+from tests.test_train_recipe import LinearRecipe, _cfg
+
+
+@pytest.mark.parametrize("target", ["final.pt", "checkpoint.pt", "history.jsonl", "."])
+def test_export_onto_the_run_folder_or_its_files_is_refused_before_training(tmp_path, target):
+    """export=out_dir/final.pt would overwrite the float32 weights with the float16 copy; out_dir itself crashed late."""
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match="export"):
+        run_recipe(LinearRecipe(), _cfg(tmp_path, export=str(out / target)), None, "toy")
+    assert not (out / "final.pt").exists()  # refused before any step
+
+
+def test_export_into_an_existing_folder_is_refused_before_training(tmp_path):
+    (tmp_path / "shipped").mkdir()
+    with pytest.raises(ConfigError, match="export.*folder"):
+        run_recipe(LinearRecipe(), _cfg(tmp_path, export=str(tmp_path / "shipped")), None, "toy")
+    assert not (tmp_path / "run" / "final.pt").exists()
+
+
+def test_export_keeps_final_pt_float32(tmp_path):
+    run_recipe(LinearRecipe(), _cfg(tmp_path, export=str(tmp_path / "shipped.pt")), None, "toy")
+    raw = torch.load(tmp_path / "run" / "final.pt", weights_only=True)
+    assert raw["state_dict"]["1.weight"].dtype == torch.float32
