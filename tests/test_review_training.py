@@ -30,3 +30,21 @@ def test_export_keeps_final_pt_float32(tmp_path):
     run_recipe(LinearRecipe(), _cfg(tmp_path, export=str(tmp_path / "shipped.pt")), None, "toy")
     raw = torch.load(tmp_path / "run" / "final.pt", weights_only=True)
     assert raw["state_dict"]["1.weight"].dtype == torch.float32
+
+
+def test_to_device_copies_to_the_cpu_synchronously(monkeypatch):
+    """A non_blocking device-to-host copy lands in pinned memory asynchronously: torch.save could read it unfinished."""
+    from livepose.core.device import to_device
+
+    calls = []
+    real_to = torch.Tensor.to
+
+    def spy(self, *args, **kwargs):
+        calls.append((args, kwargs))
+        return torch.zeros(self.shape)
+
+    monkeypatch.setattr(torch.Tensor, "to", spy)
+    on_other_device = torch.empty(3, device="meta")  # stands in for a CUDA tensor on a CPU-only machine
+    to_device({"w": on_other_device}, "cpu")
+    monkeypatch.setattr(torch.Tensor, "to", real_to)
+    assert calls and not calls[0][1].get("non_blocking", False)

@@ -46,7 +46,12 @@ def to_device(batch: Any, device: Any) -> Any:
     import torch
 
     if isinstance(batch, torch.Tensor):
-        return batch if batch.device == torch.device(device) else batch.to(device, non_blocking=True)
+        target = torch.device(device)
+        if batch.device == target:
+            return batch
+        # non_blocking only towards an accelerator: a non_blocking copy to the CPU returns before the data
+        # has arrived (pinned memory), and a checkpoint written from it could hold a partial copy
+        return batch.to(target, non_blocking=target.type != "cpu")
     if isinstance(batch, dict):
         return {k: to_device(v, device) for k, v in batch.items()}
     if isinstance(batch, tuple) and hasattr(batch, "_fields"):  # a namedtuple
