@@ -48,3 +48,39 @@ def test_to_device_copies_to_the_cpu_synchronously(monkeypatch):
     to_device({"w": on_other_device}, "cpu")
     monkeypatch.setattr(torch.Tensor, "to", real_to)
     assert calls and not calls[0][1].get("non_blocking", False)
+
+
+class DropoutRecipe(LinearRecipe):
+    """A network whose training forward draws torch randomness (dropout), so any extra draw shows in the weights."""
+
+    clock = [0.0]
+
+    def setup(self, ctx):
+        super().setup(ctx)
+        return torch.nn.Sequential(torch.nn.BatchNorm1d(3), torch.nn.Dropout(0.5), torch.nn.Linear(3, 1, bias=False))
+
+    def loss(self, model, batch):
+        DropoutRecipe.clock[0] += 60.0  # a minute a step on the fake clock
+        return super().loss(model, batch)
+
+    def validate(self, model):
+        return {"weight_norm": float(model[2].weight.norm())}
+
+
+def test_a_training_stopped_by_max_minutes_resumes_exactly(tmp_path, monkeypatch):
+    """The early stop's BatchNorm recalibration must not move the RNG state the checkpoint carries to the resume."""
+    import types
+
+    import livepose.core.training.harness as harness
+
+    monkeypatch.setattr(harness, "time", types.SimpleNamespace(monotonic=lambda: DropoutRecipe.clock[0]))
+    DropoutRecipe.clock[0] = 0.0
+    whole = run_recipe(DropoutRecipe(), _cfg(tmp_path / "whole"), None, "toy")
+    DropoutRecipe.clock[0] = 0.0
+    first = run_recipe(DropoutRecipe(), _cfg(tmp_path / "split", **{"optim.max_minutes": 2.5}), None, "toy")
+    assert first["steps"] == 3
+    DropoutRecipe.clock[0] = 0.0
+    again = run_recipe(DropoutRecipe(), _cfg(tmp_path / "split"), None, "toy")
+    assert again["resumed_from"] == 3 and again["steps"] == 6
+    a, b = (load_final_weights(r["weights"])["state_dict"] for r in (whole, again))
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -428,11 +428,15 @@ def fit(
     if cfg.bn_recalibration_batches and step > resumed_from:
         # a separate generator: the training batches after a resume stay those of one long run
         bn_rng = np.random.default_rng([cfg.seed, step])
+        # the forwards draw torch / random numbers (dropout); the checkpoint after them must carry the state of
+        # the training's last step, or a run stopped by max_minutes resumes on other draws than one long run
+        before_recalibration = _rng_state(rng)
         if recalibrate is not None:
             recalibrate(model, cfg.bn_recalibration_batches, bn_rng)
         else:
             bn_batches = iter(make_batches("train", bn_rng))
             recalibrate_batchnorm(model, lambda: loss_fn(model, to_device(next(bn_batches), device)), cfg.bn_recalibration_batches)
+        _set_rng_state(rng, before_recalibration)
         log({"step": step, "bn_recalibration_batches": cfg.bn_recalibration_batches})
     checkpoint()
     metrics = run_validation()
