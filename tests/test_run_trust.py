@@ -344,3 +344,16 @@ def test_where_the_networks_compute_is_not_part_of_the_fingerprint():
     a = result_inputs({"device": "cpu", "method": {"name": "m", "device": "cpu", "voxel_size": 0.04}})
     b = result_inputs({"device": "cuda", "method": {"name": "m", "device": "cuda:1", "voxel_size": 0.04}})
     assert a == b == {"method.name": "m", "method.voxel_size": 0.04}
+
+
+def test_a_finished_run_whose_flag_was_a_number_is_not_the_same_run(finished, tmp_path):
+    """true and 1 (false and 0) are other settings for a plain-yaml method: refused naming the key, not skipped."""
+    out = _copy(finished, tmp_path / "run")
+    metrics = json.loads((out / "metrics.json").read_text())
+    inputs = metrics["fingerprint_inputs"]
+    key = next(k for k, v in sorted(inputs.items()) if isinstance(v, bool))
+    inputs[key] = int(inputs[key])
+    metrics["fingerprint"] = "sha256:" + "0" * 64
+    (out / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        run_online(_cfg(), out)

@@ -148,10 +148,22 @@ def fingerprint(inputs: Mapping[str, Any]) -> str:
 _ABSENT = "<absent>"
 
 
+def _compared(value: Any) -> Any:
+    """:func:`_canonical` with booleans tagged: ``3 == 3.0`` stays equal, ``True == 1`` (``False == 0``) does not."""
+    value = _canonical(value)
+    if isinstance(value, bool):
+        return ("<bool>", value)
+    if isinstance(value, Mapping):
+        return {k: _compared(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_compared(v) for v in value]
+    return value
+
+
 def differing_keys(saved: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
     """Sorted keys whose values differ between two input sets (a key only in one counts)."""
     keys = set(saved) | set(now)
-    return sorted(k for k in keys if _canonical(saved.get(k, _ABSENT)) != _canonical(now.get(k, _ABSENT)))
+    return sorted(k for k in keys if _compared(saved.get(k, _ABSENT)) != _compared(now.get(k, _ABSENT)))
 
 
 def describe_differences(saved: Mapping[str, Any], now: Mapping[str, Any], limit: int = 8) -> str:
