@@ -84,3 +84,15 @@ def test_a_training_stopped_by_max_minutes_resumes_exactly(tmp_path, monkeypatch
     assert again["resumed_from"] == 3 and again["steps"] == 6
     a, b = (load_final_weights(r["weights"])["state_dict"] for r in (whole, again))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("line", ["..", "."])
+def test_a_split_line_naming_the_root_or_its_parent_is_refused(tmp_path, line):
+    """'..' passed the name pattern, so root/.. (the folder above the scenes) became a training scene."""
+    from livepose.core.errors import DataFormatError
+    from livepose.core.training.data import split_scenes
+
+    (tmp_path / "scans" / "scene0000_00").mkdir(parents=True)
+    (tmp_path / "train.txt").write_text(f"scene0000_00\n{line}\n")
+    with pytest.raises(DataFormatError, match=r"train.txt:2"):
+        split_scenes({"file": str(tmp_path / "train.txt"), "root": str(tmp_path / "scans")}, "data.train_split")

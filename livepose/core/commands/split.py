@@ -53,7 +53,7 @@ def read_split(path: str | Path, root: Optional[str | Path] = None) -> list[str]
         name = line.split("#", 1)[0].strip()
         if not name:
             continue
-        if not _NAME.match(name):
+        if not _NAME.match(name) or name in (".", ".."):
             raise DataFormatError(f"{path}:{number}: {name!r} is not a scene folder name (expected letters, digits, "
                                   "'.', '_', '+', '-' only: one folder, no path, no comma)")
         if name in seen:
