@@ -96,3 +96,18 @@ def test_a_split_line_naming_the_root_or_its_parent_is_refused(tmp_path, line):
     (tmp_path / "train.txt").write_text(f"scene0000_00\n{line}\n")
     with pytest.raises(DataFormatError, match=r"train.txt:2"):
         split_scenes({"file": str(tmp_path / "train.txt"), "root": str(tmp_path / "scans")}, "data.train_split")
+
+
+def test_optim_amp_written_off_in_yaml_is_off_and_odd_loop_values_are_refused():
+    """YAML reads ``amp: off`` as false; steps=1.5 was cut to 1, progress='false' was true, amp=null read 'None'."""
+    from omegaconf import OmegaConf
+
+    from livepose.core.training.harness import FitConfig
+
+    assert FitConfig.from_mapping(OmegaConf.create("amp: off")).amp == "off"
+    with pytest.raises(ConfigError, match=r"train\.optim\.amp: .*got None"):
+        FitConfig.from_mapping({"amp": None})
+    for key, value in (("steps", 1.5), ("steps", True), ("threads", 2.7), ("progress", "false"), ("progress", 1)):
+        with pytest.raises(ConfigError, match=rf"train\.optim\.{key}"):
+            FitConfig.from_mapping({key: value})
+    assert FitConfig.from_mapping({"steps": 3.0, "lr": 1, "progress": False}).steps == 3

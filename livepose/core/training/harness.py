@@ -97,8 +97,20 @@ class FitConfig:
         out = cls()
         if values.get("bn_recalibration_batches", 0) is None:  # null: the recipe's default (run_recipe fills it in)
             values.pop("bn_recalibration_batches")
+        from livepose.core.device import AMP_MODES
+
+        if values.get("amp") is False:  # YAML 1.1 reads an unquoted ``amp: off`` as false
+            values["amp"] = "off"
         for key, value in values.items():
             default = getattr(out, key)
+            if isinstance(default, bool) and not isinstance(value, bool):
+                raise ConfigError(f"train.optim.{key}: expected true or false, got {value!r}")
+            if isinstance(default, str) and not isinstance(value, str):
+                expected = f"one of {', '.join(AMP_MODES)}" if key == "amp" else "a string"
+                raise ConfigError(f"train.optim.{key}: expected {expected}, got {value!r}")
+            if isinstance(default, int) and not isinstance(default, bool) and (
+                    isinstance(value, bool) or (isinstance(value, float) and not value.is_integer())):
+                raise ConfigError(f"train.optim.{key}: expected an integer, got {value!r}")
             try:
                 if isinstance(default, bool):
                     value = bool(value)
@@ -111,7 +123,6 @@ class FitConfig:
             setattr(out, key, value)
         if out.steps < 0 or out.lr <= 0 or out.threads < 1:
             raise ConfigError(f"train.optim: need steps >= 0, lr > 0, threads >= 1 (got {out.steps}, {out.lr}, {out.threads})")
-        from livepose.core.device import AMP_MODES
 
         if out.amp not in AMP_MODES:
             raise ConfigError(f"train.optim.amp: expected one of {', '.join(AMP_MODES)}, got {out.amp!r}")
