@@ -111,3 +111,13 @@ def test_optim_amp_written_off_in_yaml_is_off_and_odd_loop_values_are_refused():
         with pytest.raises(ConfigError, match=rf"train\.optim\.{key}"):
             FitConfig.from_mapping({key: value})
     assert FitConfig.from_mapping({"steps": 3.0, "lr": 1, "progress": False}).steps == 3
+
+
+@pytest.mark.parametrize("value", [True, "100", float("inf"), float("nan"), -1, 0])
+def test_data_cache_mb_takes_a_finite_positive_number_only(value):
+    """true was a 1 MiB budget, '100' a TypeError, inf an OverflowError."""
+    from livepose.core.training.data import frame_budget
+
+    with pytest.raises(ConfigError, match="data.cache_mb"):
+        with frame_budget(value):
+            pass

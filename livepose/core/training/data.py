@@ -75,7 +75,10 @@ _BUDGET = FrameBudget(None)
 def frame_budget(megabytes: Optional[float]) -> Iterator[FrameBudget]:
     """Inside: the SceneCaches made keep at most ``megabytes`` of decoded frames (None = no limit)."""
     global _BUDGET
-    if megabytes is not None and not megabytes > 0:
+    import math
+
+    if megabytes is not None and (isinstance(megabytes, bool) or not isinstance(megabytes, (int, float))
+                                  or not math.isfinite(megabytes) or not megabytes > 0):
         raise ConfigError(f"data.cache_mb: expected a number > 0 or null, got {megabytes!r}")
     previous = _BUDGET
     _BUDGET = FrameBudget(None if megabytes is None else int(float(megabytes) * 2**20))
