@@ -121,3 +121,10 @@ def test_data_cache_mb_takes_a_finite_positive_number_only(value):
     with pytest.raises(ConfigError, match="data.cache_mb"):
         with frame_budget(value):
             pass
+
+
+@pytest.mark.parametrize("seed", [-1, 2**64])
+def test_a_seed_numpy_or_torch_cannot_take_is_refused_naming_it(tmp_path, seed):
+    """seed=-1 crashed with numpy's 'expected non-negative integer', 2**64 with torch's overflow, naming no key."""
+    with pytest.raises(ConfigError, match="seed"):
+        run_recipe(LinearRecipe(), _cfg(tmp_path, seed=seed), None, "toy")

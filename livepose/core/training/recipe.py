@@ -145,8 +145,8 @@ def _optim_settings(cfg: Any, recipe: TrainRecipe) -> dict[str, Any]:
     if optim.get("bn_recalibration_batches") is None:
         optim["bn_recalibration_batches"] = int(recipe.bn_recalibration_batches)
     seed = get(cfg, "seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ConfigError(f"seed: expected an integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise ConfigError(f"seed: expected an integer from 0 to 2**63-1 (numpy and torch take no other), got {seed!r}")
     optim["seed"] = seed
     return optim
 
