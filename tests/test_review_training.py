@@ -128,3 +128,22 @@ def test_a_seed_numpy_or_torch_cannot_take_is_refused_naming_it(tmp_path, seed):
     """seed=-1 crashed with numpy's 'expected non-negative integer', 2**64 with torch's overflow, naming no key."""
     with pytest.raises(ConfigError, match="seed"):
         run_recipe(LinearRecipe(), _cfg(tmp_path, seed=seed), None, "toy")
+
+
+def test_a_dataclass_instance_default_is_copied_deeply_for_each_settings_object():
+    """dataclasses.replace copied the node shallowly: every outer instance shared the default's lists."""
+    from dataclasses import dataclass, field
+
+    from livepose.core.validation import setting
+
+    @dataclass
+    class Inner:
+        scenes: list = field(default_factory=list)
+
+    @dataclass
+    class Outer:
+        train: Inner = setting(Inner(scenes=[1]), "the training node")
+
+    a, b = Outer(), Outer()
+    a.train.scenes.append(2)
+    assert b.train.scenes == [1] and Outer().train.scenes == [1]

@@ -46,9 +46,9 @@ def setting(default: Any = MISSING, doc: str = "", *, gt: Optional[float] = None
     if isinstance(default, type) and is_dataclass(default):  # a nested settings node: a fresh instance each time
         return field(default_factory=default, metadata=meta)
     if is_dataclass(default) and not isinstance(default, type):
-        import dataclasses
+        import copy
 
-        return field(default_factory=lambda: dataclasses.replace(default), metadata=meta)
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)  # its lists not shared
     if isinstance(default, (dict, list)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
