@@ -147,3 +147,16 @@ def test_a_dataclass_instance_default_is_copied_deeply_for_each_settings_object(
     a, b = Outer(), Outer()
     a.train.scenes.append(2)
     assert b.train.scenes == [1] and Outer().train.scenes == [1]
+
+
+def test_expand_splits_leaves_a_plain_dict_config_unchanged(tmp_path):
+    """dict(cfg) was shallow: the caller's data node got the split's scenes, so a second call listed them twice."""
+    from livepose.core.training.data import expand_splits
+
+    (tmp_path / "scans" / "scene0000_00").mkdir(parents=True)
+    (tmp_path / "train.txt").write_text("scene0000_00\n")
+    cfg = {"data": {"train_scenes": [{"name": "synthetic"}],
+                    "train_split": {"file": str(tmp_path / "train.txt"), "root": str(tmp_path / "scans")}}}
+    first = expand_splits(cfg)
+    assert cfg["data"]["train_scenes"] == [{"name": "synthetic"}]
+    assert expand_splits(cfg) == first and len(first["data"]["train_scenes"]) == 2

@@ -210,7 +210,9 @@ def expand_splits(cfg: Any) -> Any:
     extra = {which: split_scenes(get(cfg, f"data.{which}_split"), f"data.{which}_split") for which in ("train", "val")}
     if not any(extra.values()):
         return cfg
-    out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True)) if OmegaConf.is_config(cfg) else dict(cfg)
+    import copy
+
+    out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True)) if OmegaConf.is_config(cfg) else copy.deepcopy(dict(cfg))
     for which, scenes in extra.items():
         if scenes:
             listed = scene_configs(get(out, f"data.{which}_scenes"))
