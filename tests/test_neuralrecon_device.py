@@ -97,6 +97,10 @@ def test_mixed_precision_training_is_refused_before_any_scene_is_prepared(tmp_pa
         with pytest.raises(ConfigError, match=rf"^optim.amp={amp}: method neuralrecon trains in float32 only"):
             train_method(get_method("neuralrecon"), compose("train", ["method=neuralrecon", f"optim.amp={amp}",
                                                                       f"out_dir={tmp_path / amp}"]))
+    # YAML reads an unquoted `amp: off` as false: that is off, not refused as mixed precision
+    with pytest.raises(AssertionError, match="a scene was prepared"):  # went on past the amp check
+        train_method(get_method("neuralrecon"), compose("train", ["method=neuralrecon", "optim.amp=false",
+                                                                  f"out_dir={tmp_path / 'off'}"]))
 
 
 def test_the_saved_scene_state_holds_cpu_copies_only():

@@ -264,7 +264,7 @@ class NeuralReconRecipe(TrainRecipe):
         from livepose.core.config import get
 
         amp = get(ctx.cfg, "optim.amp", "off")
-        if amp != "off":  # refused before any scene is prepared, not as a dtype error at the first step
+        if amp not in ("off", False):  # False: YAML's unquoted off (the core reads it as off too); refused before any scene is prepared, not as a dtype error at the first step
             raise ConfigError(f"optim.amp={amp}: method neuralrecon trains in float32 only (so does the original); "
                               "livepose/core/nn/sparse.py's KernelMap.conv adds autocast's lower-precision "
                               "products into float32 sums (index_add) and fails; use optim.amp=off")
