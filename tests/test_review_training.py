@@ -160,3 +160,31 @@ def test_expand_splits_leaves_a_plain_dict_config_unchanged(tmp_path):
     first = expand_splits(cfg)
     assert cfg["data"]["train_scenes"] == [{"name": "synthetic"}]
     assert expand_splits(cfg) == first and len(first["data"]["train_scenes"]) == 2
+
+
+class CrashingRecipe(LinearRecipe):
+    """Fails at a chosen loss call: an interrupted training."""
+
+    crash_at = [None]
+    calls = [0]
+
+    def loss(self, model, batch):
+        CrashingRecipe.calls[0] += 1
+        if CrashingRecipe.calls[0] == CrashingRecipe.crash_at[0]:
+            raise KeyboardInterrupt
+        return super().loss(model, batch)
+
+
+def test_a_resumed_trainings_history_lists_each_step_once(tmp_path):
+    """Steps logged after the last checkpoint of an interrupted run were logged again by the resumed run."""
+    import json
+
+    CrashingRecipe.calls[0], CrashingRecipe.crash_at[0] = 0, 4
+    with pytest.raises(KeyboardInterrupt):
+        run_recipe(CrashingRecipe(), _cfg(tmp_path, **{"optim.checkpoint_every": 2}), None, "toy")
+    CrashingRecipe.crash_at[0] = None
+    again = run_recipe(CrashingRecipe(), _cfg(tmp_path, **{"optim.checkpoint_every": 2}), None, "toy")
+    assert again["resumed_from"] == 2
+    records = [json.loads(s) for s in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in records if "loss" in r]
+    assert steps == [1, 2, 3, 4, 5, 6]

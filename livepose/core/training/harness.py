@@ -251,6 +251,23 @@ def _on_cpu(value: Any) -> Any:
     return to_device(value, "cpu")
 
 
+def _trim_history(path: Path, step: int) -> None:
+    """Drop the history records of steps after ``step`` (an interrupted run's, past its last checkpoint)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record_step = json.loads(line).get("step")
+        except (ValueError, AttributeError):
+            record_step = None
+        if not isinstance(record_step, int) or record_step <= step:
+            kept.append(line)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(f"{line}\n" for line in kept))
+    os.replace(tmp, path)
+
+
 def _batchnorms(model: torch.nn.Module) -> list[torch.nn.Module]:
     return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
 
@@ -356,6 +373,7 @@ def fit(
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
             raise DataFormatError(f"{ckpt_path}: the training checkpoint does not fit this model and optimiser "
                                   f"({type(exc).__name__}: {exc}); train into a new out_dir or set resume=false") from None
+        _trim_history(history_path, resumed_from)  # the steps after the checkpoint are trained (and logged) again
     elif history_path.exists():
         history_path.unlink()
 
