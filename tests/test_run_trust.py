@@ -357,3 +357,14 @@ def test_a_finished_run_whose_flag_was_a_number_is_not_the_same_run(finished, tm
     (out / "metrics.json").write_text(json.dumps(metrics))
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         run_online(_cfg(), out)
+
+
+def test_a_finished_run_that_recorded_its_device_is_the_same_run(finished, tmp_path):
+    """Folders written before device left the fingerprint (dad9dc9) hold device and method.device: still skipped."""
+    out = _copy(finished, tmp_path / "run")
+    metrics = json.loads((out / "metrics.json").read_text())
+    metrics["fingerprint_inputs"]["device"] = "cpu"
+    metrics["fingerprint_inputs"]["method.device"] = "cpu"
+    metrics["fingerprint"] = "sha256:" + "0" * 64  # hashed with those keys
+    (out / "metrics.json").write_text(json.dumps(metrics))
+    assert run_online(_cfg(), out)["skipped"] is True

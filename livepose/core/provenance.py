@@ -73,6 +73,17 @@ def result_inputs(plain_cfg: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def without_non_result_keys(inputs: Mapping[str, Any]) -> dict[str, Any]:
+    """Recorded (flattened) inputs less the keys that no longer shape results (a folder written before
+    ``device`` left the fingerprint holds ``device`` and ``method.device``)."""
+
+    def non_result(key: str) -> bool:
+        head, _, rest = str(key).partition(".")
+        return head in NON_RESULT_KEYS or (bool(rest) and rest.split(".", 1)[0] in NON_RESULT_NODE_KEYS.get(head, ()))
+
+    return {k: v for k, v in inputs.items() if not non_result(k)}
+
+
 def file_digest(path: str | os.PathLike) -> str:
     """``sha256:<hex>`` of a file's bytes, or of a folder's files (relative names and contents, sorted)."""
     p = Path(path)

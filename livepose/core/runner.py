@@ -760,6 +760,10 @@ def _skip_or_refuse(folder: RunFolder, setup: _Setup) -> dict[str, Any]:
         raise ConfigError(f"{folder.path / METRICS_FILE}: the folder holds a run whose metrics.json cannot be read; "
                           "add overwrite=true to replace it, or choose another folder")
     saved = old.get("fingerprint_inputs")
+    if isinstance(saved, dict):  # keys recorded by an older livepose that no longer shape results do not count
+        from livepose.core.provenance import without_non_result_keys
+
+        saved = without_non_result_keys(saved)
     same = old.get("fingerprint") == setup.fingerprint or (isinstance(saved, dict) and not differing_keys(saved, setup.inputs))
     if same:  # equal values written differently (3 and 3.0, after a config became typed) are the same settings
         log.info("%s: skipped: the folder already holds the finished result of this configuration (fingerprint %s); "
