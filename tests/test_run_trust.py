@@ -368,3 +368,12 @@ def test_a_finished_run_that_recorded_its_device_is_the_same_run(finished, tmp_p
     metrics["fingerprint"] = "sha256:" + "0" * 64  # hashed with those keys
     (out / "metrics.json").write_text(json.dumps(metrics))
     assert run_online(_cfg(), out)["skipped"] is True
+
+
+def test_the_results_table_does_not_split_runs_by_a_recorded_device():
+    """Runs recorded before device left the fingerprint are one row with the newer ones, not 'device=cpu' rows."""
+    from livepose.core.evaluation.table import variant_labels
+
+    old = {"fingerprint_inputs": {"device": "cpu", "method.name": "m", "method.device": "cpu", "method.voxel_size": 0.04}}
+    new = {"fingerprint_inputs": {"method.name": "m", "method.voxel_size": 0.04}}
+    assert variant_labels([old, new]) == ["", ""]

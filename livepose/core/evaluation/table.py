@@ -96,8 +96,10 @@ def run_inputs(run: Mapping[str, Any]) -> dict[str, Any]:
     settings left out) and ``filter`` (``filter.*``).
     """
     inputs = run.get("fingerprint_inputs")
-    if isinstance(inputs, Mapping):
-        return {str(k): v for k, v in inputs.items()}
+    if isinstance(inputs, Mapping):  # less keys an older livepose recorded that no longer shape results (device)
+        from livepose.core.provenance import without_non_result_keys
+
+        return {str(k): v for k, v in without_non_result_keys(inputs).items()}
     out: dict[str, Any] = {}
     cfg = run.get("method_config")
     if isinstance(cfg, Mapping):
