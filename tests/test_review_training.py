@@ -188,3 +188,22 @@ def test_a_resumed_trainings_history_lists_each_step_once(tmp_path):
     records = [json.loads(s) for s in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in records if "loss" in r]
     assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_weights_files_stay_readable_when_a_recipe_gives_numpy_values_or_paths(tmp_path):
+    """meta()/finish() values torch's weights_only reader refuses (a Path, numpy) made final.pt or the export unreadable."""
+    import numpy as np
+
+    class Odd(LinearRecipe):
+        def meta(self):
+            return {"width": np.int64(3), "scale": np.float32(0.5)}
+
+        def finish(self, model, out_dir):
+            return {"where": out_dir, "f1": np.float64(0.25), "sizes": np.arange(2)}
+
+    result = run_recipe(Odd(), _cfg(tmp_path, export=str(tmp_path / "shipped.pt")), None, "toy")
+    final = load_final_weights(result["weights"])
+    shipped = load_final_weights(tmp_path / "shipped.pt")
+    assert final["meta"]["width"] == 3 and final["meta"]["scale"] == 0.5
+    assert shipped["meta"]["where"] == str(tmp_path / "run") and shipped["meta"]["f1"] == 0.25
+    assert shipped["meta"]["sizes"] == [0, 1]

@@ -214,7 +214,7 @@ def _train(recipe: TrainRecipe, cfg: Any, ctx: TrainContext, fit_cfg: Any, devic
     result = fit(
         model, recipe.batches, recipe.loss, fit_cfg, out_dir,
         validate=(lambda m: recipe.validate(m) or {}) if has_validation else None,
-        parameters=recipe.parameters(model), meta={"method": method, **recipe.meta()},
+        parameters=recipe.parameters(model), meta=_plain_meta({"method": method, **recipe.meta()}),
         resume=bool(get(cfg, "resume", True)), recalibrate=recipe.recalibrate,
     )
     extra = dict(recipe.finish(model, out_dir) or {})
@@ -238,6 +238,19 @@ def _json_safe(values: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _plain_meta(value: Any) -> Any:
+    """``value`` as what ``torch.load(weights_only=True)`` reads back: numpy values as Python ones, paths as text."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain_meta(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain_meta(v) for v in value) if type(value) in (list, tuple) else [_plain_meta(v) for v in value]
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+        return value
+    return str(value)
+
+
 def export_weights(final: Path, dest: Path, dtype: str = "float32", extra_meta: Optional[Mapping[str, Any]] = None) -> Path:
     """Write ``final.pt`` to ``dest`` with its float tensors in ``dtype`` and ``extra_meta`` added (atomic)."""
     import os
@@ -247,7 +260,7 @@ def export_weights(final: Path, dest: Path, dtype: str = "float32", extra_meta: 
     blob = load_final_weights(final, as_float32=False)
     target = getattr(torch, dtype)
     blob["state_dict"] = {k: (v.to(target) if v.is_floating_point() else v) for k, v in blob["state_dict"].items()}
-    blob["meta"] = {**blob["meta"], **dict(extra_meta or {})}
+    blob["meta"] = {**blob["meta"], **_plain_meta(dict(extra_meta or {}))}
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(dest.name + ".tmp")
