@@ -207,3 +207,20 @@ def test_weights_files_stay_readable_when_a_recipe_gives_numpy_values_or_paths(t
     assert final["meta"]["width"] == 3 and final["meta"]["scale"] == 0.5
     assert shipped["meta"]["where"] == str(tmp_path / "run") and shipped["meta"]["f1"] == 0.25
     assert shipped["meta"]["sizes"] == [0, 1]
+
+
+def test_the_checkpoint_carries_the_cuda_generators_so_a_gpu_training_resumes_exactly(tmp_path, monkeypatch):
+    """Only the CPU generator was saved: randomness drawn on the GPU (neuralrecon's torch.randperm on the
+    network's device, dropout) followed another sequence after a resume. Checked with torch.cuda stood in."""
+    saved_states = [torch.arange(4, dtype=torch.uint8)]
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: [s.clone() for s in saved_states])
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda states: restored.append([s.clone() for s in states]))
+    run_recipe(LinearRecipe(), _cfg(tmp_path, **{"optim.bn_recalibration_batches": 0}), None, "toy")
+    restored.clear()
+    again = run_recipe(LinearRecipe(), _cfg(tmp_path, **{"optim.steps": 8, "optim.bn_recalibration_batches": 0}), None, "toy")
+    assert again["resumed_from"] == 6
+    assert restored and torch.equal(restored[0][0], saved_states[0])

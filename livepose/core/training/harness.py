@@ -199,7 +199,10 @@ def seed_everything(seed: int) -> np.random.Generator:
 
 
 def _rng_state(rng: np.random.Generator) -> dict:
-    return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "random": random.getstate()}
+    state = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "random": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # draws on the GPU (dropout, randperm there)
+        state["cuda"] = list(torch.cuda.get_rng_state_all())
+    return state
 
 
 def _set_rng_state(rng: np.random.Generator, state: Mapping[str, Any]) -> None:
@@ -207,6 +210,9 @@ def _set_rng_state(rng: np.random.Generator, state: Mapping[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     rs = state["random"]
     random.setstate((rs[0], tuple(rs[1]), rs[2]))
+    cuda = state.get("cuda")
+    if cuda and torch.cuda.is_available() and len(cuda) <= torch.cuda.device_count():
+        torch.cuda.set_rng_state_all([torch.as_tensor(s, dtype=torch.uint8) for s in cuda])
 
 
 def _save_atomic(obj: Any, path: Path) -> None:
