@@ -690,7 +690,7 @@ def _read_frame(dataset: Any, evaluator: Any, t: int) -> Any:
     """Frame t from the dataset (a keyframe the session asks for); its depth is offered to the live GT."""
     frame = dataset[t]
     if evaluator is not None:
-        evaluator.offer_frame(frame)
+        evaluator.offer_frame(frame, t)  # keyed by t: the index the live GT reads, whatever frame.index says
     return frame
 
 

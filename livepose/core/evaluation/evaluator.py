@@ -127,10 +127,11 @@ class OnlineEvaluator:
     def enabled(self) -> bool:
         return self.cfg.enabled
 
-    def offer_frame(self, frame: Any) -> None:
-        """A frame the run has read (a keyframe): its depth is kept for the live GT (see :meth:`LiveGroundTruth.offer`)."""
+    def offer_frame(self, frame: Any, index: Optional[int] = None) -> None:
+        """Frame ``index`` of the dataset (default ``frame.index``), read by the run (a keyframe): its depth is
+        kept for the live GT (see :meth:`LiveGroundTruth.offer`)."""
         if self.live_gt is not None and getattr(frame, "depth", None) is not None:
-            self.live_gt.offer(frame.index, frame.depth, frame.intrinsics)
+            self.live_gt.offer(frame.index if index is None else index, frame.depth, frame.intrinsics)
 
     def frames_at(self, t: int) -> np.ndarray:
         """Indices of the frames the live GT and the trimming use at time t."""
