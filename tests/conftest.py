@@ -65,3 +65,17 @@ def _fresh_plugin_manager():
     reset_plugin_manager()
     yield
     reset_plugin_manager()
+
+
+@pytest.fixture
+def one_torch_thread():
+    """The machines are shared: one torch thread keeps the network tests fast and fair.
+
+    Modules use it for every test: ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

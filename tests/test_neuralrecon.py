@@ -21,13 +21,7 @@ from livepose.core.nn.sparse import encode as sparse_keys
 SMALL = dict(image_width=64, image_height=64, n_vox=16, voxel_size=0.1, width=0.25, alpha=0.5)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """The machines are shared: one torch thread keeps these tests fast and fair."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 K64 = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])

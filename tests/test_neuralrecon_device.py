@@ -24,12 +24,7 @@ K64 = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without a GPU")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _bundle(bundle_id: int = 0, n: int = 3, seed: int = 0) -> Bundle:
