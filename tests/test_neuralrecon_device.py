@@ -19,8 +19,7 @@ from livepose.core.interfaces import Bundle, Frame
 from livepose.plugins.neuralrecon.method import NeuralReconScene, build
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
-SMALL = dict(image_width=64, image_height=64, n_vox=16, voxel_size=0.1, width=0.25, alpha=0.5)
-K64 = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+from test_neuralrecon import K64, SMALL, _dense_model  # the same small network and camera as the plugin's tests
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without a GPU")
 
 
@@ -45,15 +44,7 @@ def _method_node(overrides: list[str], kind: str = "run"):
 
 def _occupied_model(seed: int = 1) -> NeuralRecon:
     """Small untrained weights whose occupancy heads keep every voxel, so every level and the TSDF map run."""
-    torch.manual_seed(seed)
-    model = NeuralRecon(NeuralReconConfig(**SMALL)).eval()
-    with torch.no_grad():
-        for head in model.neucon_net.occ_preds:
-            head.bias.fill_(5.0)
-        for head in model.neucon_net.tsdf_preds:
-            head.weight.zero_()
-            head.bias.fill_(0.3)
-    return model
+    return _dense_model(seed)
 
 
 def test_method_device_follows_the_run_and_an_explicit_cpu_builds_there():
