@@ -286,7 +286,10 @@ def check_recipe(name: str, overrides: Sequence[str] = (), *, run_overrides: Seq
         if blob["meta"].get("steps") != steps:
             _fail(name, f"final.pt records steps={blob['meta'].get('steps')!r}, expected {steps}")
         report.passed.append(f"recipe trains {steps} steps (loss {first['final_loss']:.4g}) and writes final.pt")
-        second = train_method(spec, compose("train", [f"method={name}", *base, f"optim.steps={steps + 1}"]))
+        try:
+            second = train_method(spec, compose("train", [f"method={name}", *base, f"optim.steps={steps + 1}"]))
+        except LiveposeError as exc:
+            _fail(name, f"a second run into the same folder (resuming at step {steps}) failed: {exc}")
         if second.get("resumed_from") != steps or second.get("steps") != steps + 1:
             _fail(name, f"a second run into the same folder should resume at step {steps} and end at {steps + 1}, "
                         f"got resumed_from={second.get('resumed_from')!r}, steps={second.get('steps')!r}")
