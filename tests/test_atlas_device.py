@@ -53,14 +53,9 @@ def _bundles(n_frames: int = 24):
 
 
 def _tensors(value):
-    if isinstance(value, torch.Tensor):
-        yield value
-    elif isinstance(value, dict):
-        for v in value.values():
-            yield from _tensors(v)
-    elif isinstance(value, (list, tuple)):
-        for v in value:
-            yield from _tensors(v)
+    from livepose.core.device import nested_leaves
+
+    return (v for v in nested_leaves(value) if isinstance(v, torch.Tensor))
 
 
 def test_method_device_follows_the_run_and_an_explicit_cpu_builds_there():

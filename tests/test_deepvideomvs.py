@@ -608,15 +608,7 @@ def test_the_state_dict_of_a_reconstruction_holds_cpu_numpy_only(tmp_path):
     state = rec.state_dict()
     assert state["recurrent"] is not None  # the LSTM state is in it, as numpy
 
-    def leaves(x):
-        if isinstance(x, dict):
-            for v in x.values():
-                yield from leaves(v)
-        elif isinstance(x, (list, tuple)):
-            for v in x:
-                yield from leaves(v)
-        else:
-            yield x
+    from livepose.core.device import nested_leaves as leaves
 
     found = list(leaves(state))
     assert not [x for x in found if isinstance(x, torch.Tensor)]

@@ -97,17 +97,9 @@ def test_the_saved_scene_state_holds_cpu_copies_only():
     parts.integrator.integrate(scene, _bundle())
     state = scene.state_dict()
 
-    def tensors(value):
-        if isinstance(value, torch.Tensor):
-            yield value
-        elif isinstance(value, dict):
-            for v in value.values():
-                yield from tensors(v)
-        elif isinstance(value, (list, tuple)):
-            for v in value:
-                yield from tensors(v)
+    from livepose.core.device import nested_leaves
 
-    found = list(tensors(state))
+    found = [v for v in nested_leaves(state) if isinstance(v, torch.Tensor)]
     assert len(found) > 10 and all(t.device.type == "cpu" for t in found)
     assert state["bundle_sites"] and state["tsdf_coords"].shape[0] > 0
     # copies, not views of the live state: the next pass must not change what was saved

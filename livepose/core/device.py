@@ -14,7 +14,7 @@ from typing import Any
 
 from livepose.core.errors import ConfigError
 
-__all__ = ["resolve_device", "to_device", "autocast", "AMP_MODES", "VALID_DEVICES"]
+__all__ = ["resolve_device", "to_device", "nested_leaves", "autocast", "AMP_MODES", "VALID_DEVICES"]
 
 VALID_DEVICES = "cpu, cuda or cuda:N"
 _CUDA = re.compile(r"^cuda(?::(\d+))?$")
@@ -59,6 +59,21 @@ def to_device(batch: Any, device: Any) -> Any:
     if isinstance(batch, (list, tuple)):
         return type(batch)(to_device(v, device) for v in batch)
     return batch
+
+
+def nested_leaves(value: Any):
+    """Every leaf of ``value`` (nested dicts, lists, tuples), in order: what :func:`to_device` would visit.
+
+    Checks such as "a saved state holds no GPU tensor" walk a state with it.
+    """
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from nested_leaves(v)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            yield from nested_leaves(v)
+    else:
+        yield value
 
 
 #: ``optim.amp``: off, or the autocast dtype (bf16 on CPUs and recent GPUs; fp16 with a gradient scaler on CUDA)
