@@ -576,5 +576,40 @@ def test_replace_depth_is_deintegrate_then_integrate_and_remeshes_only_changes(f
     assert_same_mesh(mesh, ref.extract_mesh())
     vol.replace_depth(d2, d2, K, p, **({"old_color": c2, "new_color": c2} if color else {}))
     assert vol.last_mesh_stats is not None and len(vol._take_dirty_keys()) == 0  # nothing changed
+    before = vol.copy()
     with pytest.raises(ValueError, match="was not integrated"):
         vol.replace_depth(frames[5][0], d, K, frames[5][2], **cols)
+    assert_same_volume(vol, before)  # a refused swap leaves the volume as it was
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_replace_depth_equals_the_two_updates_for_random_edits(frames, seed):
+    """The one-pass swap against deintegrate + integrate, for edits of every kind: a patch
+    moved, lost, appeared, pushed past max_depth, all of the map, or one pixel."""
+    rng = np.random.default_rng(seed)
+    vol = fuse(frames, [0, 2, 3], new_volume(block_size=4, color=False))
+    ref = vol.copy()
+    d, _, p = frames[2]
+    cur = d
+    for _ in range(6):
+        nxt = cur.copy()
+        kind = rng.integers(0, 6)
+        r0, c0 = rng.integers(0, nxt.shape[0] - 8), rng.integers(0, nxt.shape[1] - 8)
+        patch = (slice(r0, r0 + rng.integers(1, 30)), slice(c0, c0 + rng.integers(1, 30)))
+        if kind == 0:
+            nxt[patch] *= rng.uniform(0.8, 1.2)
+        elif kind == 1:
+            nxt[patch] = 0
+        elif kind == 2:
+            nxt[patch] = rng.uniform(0.5, 2.5)
+        elif kind == 3:
+            nxt[patch] = 10.0  # beyond max_depth: invalid
+        elif kind == 4:
+            nxt = nxt * np.float32(1.01)
+        else:
+            nxt[r0, c0] += np.float32(0.05)
+        vol.replace_depth(cur, nxt, K, p)
+        ref.deintegrate(cur, K, p)
+        ref.integrate(nxt, K, p)
+        assert_same_volume(vol, ref)
+        cur = nxt

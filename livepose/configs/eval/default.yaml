@@ -20,6 +20,6 @@ trim_scale: 0.25       # render resolution relative to the frames (0.25 of 540x3
 # metrics
 threshold: 0.05        # metres: precision / recall distance
 downsample: 0.02       # metres: voxel downsampling of both vertex sets (0 = none)
-workers: 1             # threads of the evaluation: KD-tree queries and the GT / trim TSDF updates
-                       # (-1: all cores for the queries, the run's `threads` for the TSDF)
+workers: 1             # threads of the evaluation: KD-tree queries, the GT / trim TSDF updates and the trim ray casting
+                       # (-1: all cores for the queries and the ray casting, the run's `threads` for the TSDF)
 depth_cache_mb: 512    # GT depths kept in memory for re-integration

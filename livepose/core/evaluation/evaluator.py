@@ -121,7 +121,8 @@ class OnlineEvaluator:
             c = self.cfg
             self.live_gt = LiveGroundTruth(dataset, c.voxel_size, c.trunc_voxels, c.max_depth, c.stride, c.depth_cache_mb)
             if c.trim:
-                self.trimmer = MeshTrimmer(c.voxel_size, c.trunc_voxels, c.max_depth, scale=c.trim_scale)
+                self.trimmer = MeshTrimmer(c.voxel_size, c.trunc_voxels, c.max_depth, scale=c.trim_scale,
+                                           threads=0 if c.workers == -1 else c.workers)
 
     @property
     def enabled(self) -> bool:

@@ -86,14 +86,16 @@ def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], pixels: Op
 
 
 def iter_depths(
-    mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_000, pixels: Optional[Sequence[Optional[np.ndarray]]] = None
+    mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_000, pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
+    threads: int = 0,
 ) -> Iterator[np.ndarray]:
     """Yield, per camera, ``mesh`` (trimesh) rendered as (H, W) float32 z-depth, 0 = no hit.
 
     One ``RaycastingScene`` is built; rays of several cameras are cast together, at most
     ``batch_rays`` at a time. ``pixels[i]`` (flat pixel indices, or None for all) casts
     only those rays of camera i and yields their depths, (n,) float32: each ray is the
-    one a full render casts, so the values are the same.
+    one a full render casts, so the values are the same. ``threads``: Open3D's ray-casting
+    threads (0 = all cores).
     """
     if len(cameras) == 0:
         return
@@ -116,7 +118,7 @@ def iter_depths(
         rays = np.concatenate(
             [camera_rays(K, P, hw, pix) for (K, P, hw), pix in zip(chunk, chunk_pixels)]
         )
-        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)["t_hit"].numpy()
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
         start = 0
         for (_, _, (h, w)), pix in zip(chunk, chunk_pixels):
@@ -348,14 +350,21 @@ class MeshTrimmer:
             surface is fused exactly like the GT depth).
         scale: render resolution relative to each frame (1 = full size).
         batch_rays: cast at most this many rays in one call (bounds memory).
+        threads: Open3D's ray-casting threads (0 = all cores; the evaluator passes
+            ``eval.workers``, 1 by default: on a shared machine one thread casts the same
+            rays for less CPU time than several that wait for each other).
     """
 
-    def __init__(self, voxel_size: float = 0.04, trunc_voxels: float = 3.0, max_depth: float = 3.0, scale: float = 0.25, batch_rays: int = 2_000_000) -> None:
+    def __init__(self, voxel_size: float = 0.04, trunc_voxels: float = 3.0, max_depth: float = 3.0, scale: float = 0.25,
+                 batch_rays: int = 2_000_000, threads: int = 0) -> None:
         if not 0 < scale <= 1:
             raise ValueError(f"trim scale: expected 0 < scale <= 1, got {scale}")
         self.voxel_size, self.trunc_voxels, self.max_depth = float(voxel_size), float(trunc_voxels), float(max_depth)
         self.scale = float(scale)
         self.batch_rays = int(batch_rays)
+        if int(threads) != threads or threads < 0:
+            raise ValueError(f"trim threads: expected 0 (all cores) or a positive integer, got {threads!r}")
+        self.threads = int(threads)
         self.last_timing: dict[str, float] = {}
         self._volume: Optional[TSDFVolume] = None
         #: view key -> (K, pose, rendered depth) currently fused in the incremental volume
@@ -380,7 +389,7 @@ class MeshTrimmer:
         t0 = time.perf_counter()
         vol = self._new_volume()
         render_s = fuse_s = 0.0
-        depths = iter_depths(mesh, cameras, self.batch_rays)
+        depths = iter_depths(mesh, cameras, self.batch_rays, threads=self.threads)
         for K, P, _ in cameras:
             r0 = time.perf_counter()
             depth = next(depths)
@@ -475,7 +484,7 @@ class MeshTrimmer:
         cams = [views[k] for k in keys]
         render_s = fuse_s = 0.0
         n_refused = 0
-        depths = iter_depths(mesh, cams, self.batch_rays, pixels)
+        depths = iter_depths(mesh, cams, self.batch_rays, pixels, self.threads)
         for key, (K, P, _), pix in zip(keys, cams, pixels):
             r0 = time.perf_counter()
             depth = next(depths)

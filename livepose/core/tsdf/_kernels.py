@@ -353,3 +353,179 @@ def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size
                         obs[sa + a, sb + b, sc + c] = True
     mask, crossing = _cube_mask(tsdf, obs)
     return tsdf, mask, crossing
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _voxel_term(d, z, trunc, inv_trunc, max_depth):
+    """(valid, quantised distance) of one depth reading d for a voxel at depth z (the rule of :func:`update_blocks`)."""
+    if not (d > 0.0) or d > max_depth:
+        return False, np.int32(0)
+    diff = d - z
+    if diff < -trunc:
+        return False, np.int32(0)
+    dist = diff * inv_trunc
+    if dist > 1.0:
+        dist = 1.0
+    return True, np.int32(np.floor(dist * DIST_SCALE + 0.5))
+
+
+@njit(cache=True, nogil=True)
+def replace_blocks(
+    stats,
+    start,
+    stop,
+    slots,
+    roles,
+    block_coords,
+    tsdf_sum,
+    weight_sum,
+    color_sum,
+    depth_old,
+    depth_new,
+    color_old,
+    color_new,
+    use_color,
+    changed_sat,
+    projection,
+    voxel_size,
+    block_size,
+    trunc,
+    max_depth,
+    weight_q,
+):
+    """Swap one camera's depth map for another in the blocks ``slots[start:stop]``, in one pass.
+
+    The same sums as :func:`update_blocks` removing ``depth_old`` (``weight_q`` > 0) from
+    the blocks whose ``roles`` bit 1 is set and adding ``depth_new`` to those with bit 2
+    (both maps seen from the one ``projection``, (3, 4) = K @ world-to-camera): the
+    difference of the two terms is added, in wrapping int32 arithmetic, which equals the
+    two additions. Why: a re-rendered view differs from what is fused in a few pixels;
+    a voxel of a role-3 block whose pixel holds the same reading (and colour) in both
+    maps gets back its own sums and is skipped, and so is a role-3 block whose projected
+    box (its corner voxel centres, 2 pixels wider) covers no pixel of ``changed_sat``
+    ((H + 1, W + 1) summed-area table of the pixels that differ). ``weight_q`` < 0
+    undoes a call. ``stats`` (n, 5): voxels updated, voxels with a negative weight,
+    voxels with a positive weight afterwards, voxels past MAX_WEIGHT_Q, 1 if the block
+    was visited (0: skipped, its sums are unchanged).
+    """
+    H, W = depth_old.shape
+    n = slots.shape[0]
+    inv_trunc = 1.0 / trunc
+    B = block_size
+    P = projection
+    wq32 = np.int32(weight_q)
+    for j in range(start, min(stop, n)):
+        s = slots[j]
+        role = roles[j]
+        ox = block_coords[s, 0] * B
+        oy = block_coords[s, 1] * B
+        oz = block_coords[s, 2] * B
+        if role == 3:  # skip the block when no pixel under its projected box changed
+            near = False
+            umin = np.inf
+            umax = -np.inf
+            vmin = np.inf
+            vmax = -np.inf
+            for cx in range(2):
+                X = (ox + cx * (B - 1)) * voxel_size
+                for cy in range(2):
+                    Y = (oy + cy * (B - 1)) * voxel_size
+                    for cz in range(2):
+                        Z = (oz + cz * (B - 1)) * voxel_size
+                        zc = P[2, 0] * X + P[2, 1] * Y + P[2, 2] * Z + P[2, 3]
+                        if zc <= 1e-3:
+                            near = True
+                            continue
+                        uc = (P[0, 0] * X + P[0, 1] * Y + P[0, 2] * Z + P[0, 3]) / zc
+                        vc = (P[1, 0] * X + P[1, 1] * Y + P[1, 2] * Z + P[1, 3]) / zc
+                        umin = min(umin, uc)
+                        umax = max(umax, uc)
+                        vmin = min(vmin, vc)
+                        vmax = max(vmax, vc)
+            if not near:
+                u0 = int(min(max(np.floor(umin) - 2.0, 0.0), W))
+                u1 = int(min(max(np.ceil(umax) + 3.0, 0.0), W))
+                v0 = int(min(max(np.floor(vmin) - 2.0, 0.0), H))
+                v1 = int(min(max(np.ceil(vmax) + 3.0, 0.0), H))
+                count = changed_sat[v1, u1] - changed_sat[v0, u1] - changed_sat[v1, u0] + changed_sat[v0, u0]
+                if count == 0:
+                    stats[j, 0] = 0
+                    stats[j, 1] = 0
+                    stats[j, 2] = -1  # not counted: the block keeps its sums
+                    stats[j, 3] = 0
+                    stats[j, 4] = 0
+                    continue
+        use_old = (role & 1) != 0
+        use_new = (role & 2) != 0
+        updated = 0
+        negative = 0
+        overflow = 0
+        for lx in range(B):
+            X = (ox + lx) * voxel_size
+            for ly in range(B):
+                Y = (oy + ly) * voxel_size
+                cu = P[0, 0] * X + P[0, 1] * Y + P[0, 3]
+                cv = P[1, 0] * X + P[1, 1] * Y + P[1, 3]
+                cz = P[2, 0] * X + P[2, 1] * Y + P[2, 3]
+                row = (lx * B + ly) * B
+                for lz in range(B):
+                    Z = (oz + lz) * voxel_size
+                    z = cz + P[2, 2] * Z
+                    if z <= 0.0:
+                        continue
+                    inv_z = 1.0 / z
+                    u = (cu + P[0, 2] * Z) * inv_z + 0.5
+                    if not (u >= 0.0 and u < W):
+                        continue
+                    v = (cv + P[1, 2] * Z) * inv_z + 0.5
+                    if not (v >= 0.0 and v < H):
+                        continue
+                    px = np.int64(u)
+                    py = np.int64(v)
+                    d_old = depth_old[py, px]
+                    d_new = depth_new[py, px]
+                    if use_old and use_new and d_old == d_new:
+                        if not use_color:
+                            continue
+                        if (color_old[py, px, 0] == color_new[py, px, 0] and color_old[py, px, 1] == color_new[py, px, 1]
+                                and color_old[py, px, 2] == color_new[py, px, 2]):
+                            continue
+                    ok_old = False
+                    dq_old = np.int32(0)
+                    if use_old:
+                        ok_old, dq_old = _voxel_term(d_old, z, trunc, inv_trunc, max_depth)
+                    ok_new = False
+                    dq_new = np.int32(0)
+                    if use_new:
+                        ok_new, dq_new = _voxel_term(d_new, z, trunc, inv_trunc, max_depth)
+                    if not (ok_old or ok_new):
+                        continue
+                    idx = row + lz
+                    w_new = np.int64(weight_sum[s, idx])
+                    if ok_old:
+                        tsdf_sum[s, idx] -= wq32 * dq_old
+                        w_new -= wq32
+                        if w_new < 0:  # as deintegrate checks it, before the new term
+                            negative += 1
+                    if ok_new:
+                        tsdf_sum[s, idx] += wq32 * dq_new
+                        w_new += wq32
+                        if w_new > MAX_WEIGHT_Q:
+                            overflow += 1
+                    weight_sum[s, idx] = w_new
+                    if use_color:
+                        for ch in range(3):
+                            if ok_new:
+                                color_sum[s, idx, ch] += wq32 * np.int32(color_new[py, px, ch])
+                            if ok_old:
+                                color_sum[s, idx, ch] -= wq32 * np.int32(color_old[py, px, ch])
+                    updated += 1
+        alive = 0
+        for idx in range(B * B * B):
+            if weight_sum[s, idx] > 0:
+                alive += 1
+        stats[j, 0] = updated
+        stats[j, 1] = negative
+        stats[j, 2] = alive
+        stats[j, 3] = overflow
+        stats[j, 4] = 1

@@ -240,12 +240,9 @@ class TSDFVolume:
             self._color_sum = grow(self._color_sum)
         self._free.extend(range(new - 1, old - 1, -1))
 
-    #: set while replace_depth works out itself which blocks changed
-    _suspend_dirty = False
-
     def _mark_dirty(self, keys: np.ndarray) -> None:
         """Remember blocks whose sums may change (only needed once a mesh is cached)."""
-        if self._mesh_cache is not None and not self._suspend_dirty:
+        if self._mesh_cache is not None:
             self._dirty_keys.append(keys)
 
     def _take_dirty_keys(self) -> np.ndarray:
@@ -429,59 +426,89 @@ class TSDFVolume:
         what ``deintegrate(old_depth, ...)`` then ``integrate(new_depth, ...)`` leaves.
 
         Why: when the two maps differ in a few pixels (a re-rendered view), most blocks
-        would get back the sums they had. A block that both maps touch and whose voxels
+        would get back the sums they had. One pass (:func:`_kernels.replace_blocks`) adds
+        the difference of the two terms: a block that both maps touch and whose voxels
         all project (a box around its projected corners, 2 pixels wider) onto pixels
-        where the maps (and colours) agree is skipped: its terms cancel exactly. Only the
-        other blocks are updated, and only they are meshed again by the next incremental
+        where the maps (and colours) agree is skipped, and so is every voxel whose pixel
+        agrees; only the other blocks are marked for the next incremental
         :meth:`extract_mesh`. ``pose`` (4, 4) camera-to-world (metres, OpenCV axes).
         Raises ``ValueError`` like :meth:`deintegrate` / :meth:`integrate` (checked on
-        the blocks updated), leaving the volume unchanged.
+        the voxels updated), leaving the volume unchanged.
         """
         d_old, k, p, wq, c_old = self._prepare(old_depth, intrinsics, pose, weight, old_color)
         d_new, _, _, _, c_new = self._prepare(new_depth, intrinsics, pose, weight, new_color)
         if d_old.shape != d_new.shape:
             raise ValueError(f"replace_depth: the two depth maps differ in size, {d_old.shape} and {d_new.shape}")
-        keys_old, keys_new = self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p)
         changed = d_old != d_new
-        if self._color_sum is not None:
+        use_color = self._color_sum is not None
+        if use_color:
             changed |= (c_old != c_new).any(axis=-1)
-        both = np.intersect1d(keys_old, keys_new, assume_unique=True)
-        skip = both[~self._blocks_seeing(both, changed, k, p)]  # blocks whose terms cancel are left out
-        keys_old = np.setdiff1d(keys_old, skip, assume_unique=True)
-        keys_new = np.setdiff1d(keys_new, skip, assume_unique=True)
-        self._deintegrate_keys(keys_old, d_old, k, p, wq, c_old)
-        try:
-            self._integrate_keys(keys_new, d_new, k, p, wq, c_new)
-        except ValueError:
-            self._integrate_keys(keys_old, d_old, k, p, wq, c_old)  # integer sums: restores exactly
-            raise
-
-    def _blocks_seeing(self, keys: np.ndarray, changed: np.ndarray, k: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """(len(keys),) bool: whether a voxel centre of the block may project onto a pixel of
-        ``changed`` (H, W) bool (conservative: True when a corner is near or behind the camera)."""
-        if keys.size == 0:
-            return np.zeros(0, dtype=bool)
-        h, w = changed.shape
         if not changed.any():
-            return np.zeros(keys.size, dtype=bool)
-        B = self.block_size
-        lo = K_.unpack_keys(keys) * B
-        corners = np.stack([lo + np.array(m) * (B - 1) for m in np.ndindex(2, 2, 2)], axis=1) * self.voxel_size  # (N, 8, 3)
-        world_to_cam = np.linalg.inv(pose)
-        cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-        z = cam[..., 2]
-        near = (z <= 1e-3).any(axis=1)
-        zs = np.where(z > 1e-3, z, 1.0)
-        u = k[0, 0] * cam[..., 0] / zs + k[0, 2]
-        v = k[1, 1] * cam[..., 1] / zs + k[1, 2]
-        u0 = np.clip(np.floor(u.min(1)) - 2, 0, w).astype(np.int64)
-        u1 = np.clip(np.ceil(u.max(1)) + 3, 0, w).astype(np.int64)
-        v0 = np.clip(np.floor(v.min(1)) - 2, 0, h).astype(np.int64)
-        v1 = np.clip(np.ceil(v.max(1)) + 3, 0, h).astype(np.int64)
-        sat = np.zeros((h + 1, w + 1), dtype=np.int64)  # summed-area table of the changed pixels
-        sat[1:, 1:] = changed.astype(np.int64).cumsum(0).cumsum(1)
-        count = sat[v1, u1] - sat[v0, u1] - sat[v1, u0] + sat[v0, u0]
-        return near | (count > 0)
+            return  # the terms cancel everywhere
+        keys_old, keys_new = self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p)
+        keys = np.union1d(keys_old, keys_new)
+        roles = np.where(np.isin(keys, keys_old, assume_unique=True), 1, 0) + np.where(np.isin(keys, keys_new, assume_unique=True), 2, 0)
+        key_list = keys.tolist()
+        index = self._index
+        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        absent = slots < 0
+        # an absent block holds no term of the old map (its integration kept no voxel there)
+        roles[absent] &= 2
+        keep = roles > 0
+        keys, roles, slots, absent = keys[keep], roles[keep], slots[keep], absent[keep]
+        key_list = keys.tolist()
+        new = np.flatnonzero(absent)
+        if new.size:
+            if new.size > len(self._free):
+                self._grow(new.size - len(self._free))
+            free = self._free
+            new_slots = np.array([free.pop() for _ in range(new.size)], dtype=np.int64)
+            slots[new] = new_slots
+            self._coords[new_slots] = K_.unpack_keys(keys[new])
+            for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
+                index[key] = slot
+        sat = np.zeros((changed.shape[0] + 1, changed.shape[1] + 1), dtype=np.int64)  # summed-area table
+        sat[1:, 1:] = changed.cumsum(0, dtype=np.int64).cumsum(1)
+        if use_color:
+            colors = (c_old, c_new, self._color_sum)
+        else:
+            colors = (np.zeros((1, 1, 3), dtype=np.uint8),) * 2 + (np.zeros((1, 1, 3), dtype=np.int32),)
+        stats = self._run_replace(slots, roles, d_old, d_new, colors, sat, k, p, wq, use_color)
+        visited = stats[:, 4] == 1
+        bad_negative, bad_overflow = int(stats[:, 1].sum()), int(stats[:, 3].sum())
+        if bad_negative or bad_overflow:
+            self._run_replace(slots, roles, d_old, d_new, colors, sat, k, p, -wq, use_color)  # integer sums: restores
+            self._release_empty(key_list, slots, new)
+            if bad_negative:
+                raise ValueError(
+                    "replace_depth: the old depth map (with these intrinsics, pose and weight) was not integrated into "
+                    f"this volume; {bad_negative} voxel weights would become negative. Pass the fused map and its pose."
+                )
+            raise ValueError(
+                f"replace_depth: {bad_overflow} voxels would pass the maximum accumulated weight "
+                f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
+            )
+        self._mark_dirty(keys[visited])
+        dead = np.flatnonzero(visited & (stats[:, 2] == 0))
+        if dead.size:  # blocks left without an observed voxel (new blocks no voxel landed in, too)
+            self._release([key_list[i] for i in dead.tolist()], slots[dead])
+
+    def _run_replace(self, slots: np.ndarray, roles: np.ndarray, d_old, d_new, colors, sat: np.ndarray,
+                     k: np.ndarray, pose: np.ndarray, wq: int, use_color: bool) -> np.ndarray:
+        """:func:`_kernels.replace_blocks` over ``slots`` on the TSDF threads; (n, 5) stats."""
+        projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
+        stats = np.zeros((slots.shape[0], 5), dtype=np.int64)
+        c_old, c_new, color_sum = colors
+
+        def job(start: int, stop: int) -> None:
+            K_.replace_blocks(
+                stats, start, stop, slots, roles, self._coords, self._tsdf_sum, self._weight_sum, color_sum,
+                d_old, d_new, c_old, c_new, use_color, sat, projection, self.voxel_size, self.block_size,
+                self.trunc, self.max_depth, wq,
+            )
+
+        _run_chunked(job, slots.shape[0])
+        return stats
 
     # ------------------------------------------------------------------ read-out
 
