@@ -331,3 +331,54 @@ def test_plot_variant_labels_name_the_setting_that_differs(tmp_path):
         (d / "metrics.json").write_text(json.dumps(m))
     labels = [c.label for c in report.panel_curves(find_runs([tmp_path]))]
     assert labels == ["De-integration [filter.update_threshold_m=0.3]", "De-integration [filter.update_threshold_m=0.45]"]
+
+
+def test_rows_over_different_scenes_are_not_ranked_and_the_caption_says_what_each_lacks(tmp_path):
+    """No averaging of what differs: a strategy whose job failed on one scene averages fewer scenes;
+    its method's rows are then not ranked against each other, and the caption says why."""
+    for scene in ("s1", "s2"):
+        for s in ("no_updates", "reintegrate", "deintegrate"):
+            if (scene, s) != ("s2", "no_updates"):
+                _write_run(tmp_path / "runs" / scene / s, s, scene=scene)
+    assert cli(["report", str(tmp_path / "runs")]) == 0
+    md = (tmp_path / "runs" / "table.md").read_text()
+    table = md.split("\n\n")[0]
+    assert "**" not in table and "<u>" not in table
+    assert ("Not ranked: rgbd: its rows average different scenes (No updates 1 (lacks dvmvs:s2); Re-integration 2; "
+            "De-integration 2), so they are not ranked") in md
+    # the same scenes for every row: ranked as before
+    assert cli(["report", str(tmp_path / "runs" / "s1"), "--out", str(tmp_path / "s1")]) == 0
+    assert "**0.596**" in (tmp_path / "s1" / "table.md").read_text()
+
+
+def test_the_report_names_job_folders_that_hold_no_result(tmp_path, capsys):
+    """No lost runs: failed, killed and failed-again job folders are named under the table and on stderr."""
+    sweep = tmp_path / "sweep"
+    _write_run(sweep / "ok", "deintegrate")
+    (sweep / "ok" / ".hydra").mkdir()
+    (sweep / "failed" / ".hydra").mkdir(parents=True)
+    (sweep / "failed" / "livepose-error.log").write_text("2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value\n")
+    (sweep / "killed" / ".hydra").mkdir(parents=True)
+    _write_run(sweep / "again", "no_updates")
+    import os
+    import time
+
+    log = sweep / "again" / "livepose-error.log"
+    log.write_text("2026-12-23 11:00:00 OutputError: disk full\n")
+    later = time.time() + 5
+    os.utime(log, (later, later))
+    assert cli(["report", str(sweep)]) == 0
+    md = (sweep / "table.md").read_text()
+    assert "Job folders without a result, not in the table (3):" in md
+    assert f"{sweep / 'failed'} (failed: 2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value)" in md
+    assert f"{sweep / 'killed'} (no metrics.json (killed, still running, or never started))" in md
+    assert f"{sweep / 'again'} (its last attempt failed (the older result is used): 2026-12-23 11:00:00 OutputError: disk full)" in md
+    assert f"{sweep / 'ok'} (" not in md
+    assert "Job folders without a result" in capsys.readouterr().err
+    # nothing finished at all: the error names the failed folders too
+    only = tmp_path / "only"
+    (only / "failed" / ".hydra").mkdir(parents=True)
+    (only / "failed" / "livepose-error.log").write_text("x ConfigError: bad\n")
+    assert cli(["report", str(only)]) == 1
+    err = capsys.readouterr().err
+    assert "no metrics.json" in err and f"{only / 'failed'} (failed: x ConfigError: bad)" in err

@@ -124,10 +124,25 @@ def test_submitit_local_runs_a_sweep_and_a_failed_job_does_not_stop_the_others(t
     sweep = tmp_path / "sub"
     argv = ["run", "-m", "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${eval.max_depth}",
             "strategy=deintegrate", "eval.max_depth=3.0,-1.0", *TINY]
-    cli.main(argv)  # the failed job is reported by its own process, not raised here
+    assert cli.main(argv) == 1  # the failed job ran in a process of its own; the sweep's exit status still says so
     assert sorted(_runs(sweep)) == ["3.0"]
     error = (sweep / "-1.0" / "livepose-error.log").read_text()
     assert "eval.max_depth" in error and "positive" in error
+
+
+def test_a_sweep_with_a_failed_job_exits_1_naming_it_and_an_old_failure_is_not_counted_again(tmp_path, capfd):
+    """No lost runs: a failed job does not stop the others, but the sweep's exit status is 1 and
+    the log names the folder; a later sweep into the same folder that does not fail exits 0."""
+    from livepose.core.commands.run import SweepFailures
+
+    sweep = tmp_path / "sw"
+    base = ["run", "-m", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${eval.max_depth}", "strategy=deintegrate", *TINY]
+    assert cli.main([*base, "eval.max_depth=3.0,-1.0"]) == 1
+    assert sorted(_runs(sweep)) == ["3.0"] and (sweep / "-1.0" / "livepose-error.log").is_file()
+    assert SweepFailures.failed == [str(sweep / "-1.0")]
+    assert "1 job(s) of this sweep failed" in capfd.readouterr().err
+    assert cli.main([*base, "eval.max_depth=3.0"]) == 0  # skipped as finished; the old error log is older than this sweep
+    assert SweepFailures.failed == []
 
 
 def test_split_files_give_one_sweep_value_and_bad_ones_name_the_line(tmp_path, capsys):

@@ -38,3 +38,6 @@ hydra:
     subdir: ${hydra.job.num}_${method.name}_${strategy.name}
   job:
     chdir: false
+  callbacks:
+    sweep_failures:             # after a sweep: exit status 1 naming the job folders that failed (any launcher)
+      _target_: livepose.core.commands.run.SweepFailures

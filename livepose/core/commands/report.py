@@ -13,7 +13,9 @@ Reads every metrics.json under the given run or multirun directories and writes,
   latencies, every row ranked); column Scenes counts the scenes averaged ("1 of 2": a scene with
   null metrics, named below the table, is counted but not averaged); the caption under
   the table says how many runs and scenes, and the evaluation's ``eval.stride`` (1: every
-  frame, the paper's Eq. 1; larger: a fast approximation);
+  frame, the paper's Eq. 1; larger: a fast approximation); a method whose rows average
+  different scenes is not ranked (the caption names what each row lacks), and job folders
+  without a result (failed, killed or unfinished jobs) are named there too;
 - fscore_over_time.png: the F-score at each checkpoint (checkpoints.csv) for each
   run, one panel per method and scene, labelled by strategy and the settings that tell the
   panel's runs apart, update events (events.jsonl) marked with one symbol per strategy
@@ -33,8 +35,10 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from livepose.core.atomic import ensure_dir, replacing, write_text
-from livepose.core.evaluation.rundir import RunDir, find_runs
-from livepose.core.evaluation.table import AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table, variant_labels
+from livepose.core.errors import DataFormatError
+from livepose.core.evaluation.rundir import RunDir, find_runs, folders_without_result
+from livepose.core.evaluation.table import (AVERAGED_KEYS, STRATEGY_LABELS, aggregate_rows, format_table, scene_mismatches,
+                                            variant_labels)
 
 CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "n_scenes", "n_scored_scenes", "unscored_scenes",
                "n_runs", "n_unscored_runs", "scenes")
@@ -194,9 +198,19 @@ def stride_note(runs: Sequence[dict]) -> str:
     return f"Evaluation: eval.stride differs between runs: {parts} (rows with another stride are labelled)."
 
 
-def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = ()) -> str:
+def missing_note(missing: Sequence[tuple[Path, str]], limit: int = 20) -> str:
+    """The line naming the job folders whose last attempt left no result (empty when none)."""
+    if not missing:
+        return ""
+    items = [f"{folder} ({why})" for folder, why in missing[:limit]]
+    more = f"; ... and {len(missing) - limit} more" if len(missing) > limit else ""
+    return f"Job folders without a result, not in the table ({len(missing)}): " + "; ".join(items) + more + "."
+
+
+def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = (), missing: Sequence[tuple[Path, str]] = ()) -> str:
     """The lines under the table: what was averaged, how the runs were evaluated (``runs``:
-    their metrics.json), and every row with null metrics."""
+    their metrics.json), every row with null metrics, methods whose rows average different
+    scenes (not ranked), and the job folders that hold no result (``missing``)."""
     scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
     counts = {(r["n_scored_scenes"], r["n_scenes"]) for r in rows}
     if counts == {(1, 1)} and len(scenes) == 1:
@@ -216,6 +230,10 @@ def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = ()) -> 
                  + (f" (scenes not averaged: {r['unscored_scenes'].replace(';', ', ')})" if r["unscored_scenes"] else "")
                  for r in nulls]
         note += "\nNull metrics (nothing was scored; not averaged, counted in Scenes): " + "; ".join(items) + "."
+    for line in scene_mismatches(rows):
+        note += f"\nNot ranked: {line}."
+    if missing:
+        note += "\n" + missing_note(missing)
     return note
 
 
@@ -227,14 +245,22 @@ def main(argv: list[str]) -> int:
                              "2: its Table 2 layout (lettered rows per method: F-score and latencies, all rows ranked)")
     parser.add_argument("--out", default=None, help="where to write table.md, table.csv, fscore_over_time.png (default: the first DIR)")
     args = parser.parse_args(argv)
-    runs = find_runs(args.dirs)
+    missing = folders_without_result(args.dirs)
+    try:
+        runs = find_runs(args.dirs)
+    except DataFormatError as exc:
+        if missing and str(exc).startswith("no metrics.json"):
+            raise DataFormatError(f"{exc}. {missing_note(missing)}") from None
+        raise
     out = Path(args.out) if args.out else Path(args.dirs[0])
     if out.is_file():
         out = out.parent
     ensure_dir(out)
     rows = aggregate_rows([r.metrics for r in runs])
     table = format_table(rows, table=args.table)
-    note = table_note(rows, len(runs), [r.metrics for r in runs])
+    note = table_note(rows, len(runs), [r.metrics for r in runs], missing)
+    if missing:
+        print(f"livepose report: {missing_note(missing)}", file=sys.stderr)
     write_text(out / "table.md", f"{table}\n\n{note}\n")
     write_csv(rows, out / "table.csv")
     n_lines = plot_fscore_over_time(runs, out / "fscore_over_time.png")

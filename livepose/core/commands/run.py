@@ -8,10 +8,11 @@ F-score, so hydra sweepers can optimise it.
 from __future__ import annotations
 
 import logging
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import livepose.core.config  # noqa: F401  (registers the ${livepose_scene:...} resolver, in launcher workers too)
 from livepose.core.errors import LiveposeError, OutputError
+from livepose.core.evaluation.rundir import FAILURE_FILE  # the error log a failed job leaves in its folder
 
 log = logging.getLogger("livepose.run")
 
@@ -52,15 +53,14 @@ def run_task(cfg: Any, errors: list) -> Any:
         _record_failure(out_dir, error)
         errors.append(error)
         return None
+    except Exception as exc:  # a bug (a plugin's, or ours): recorded for the sweep's check, then raised as is
+        _record_failure(out_dir, exc)
+        raise
     from livepose.core.evaluation import format_table
 
     skipped = " (skipped: it already holds the finished result of this config fingerprint)" if metrics.get("skipped") else ""
     print(f"\n{out_dir}{skipped}\n{format_table([metrics])}\n", flush=True)
     return metrics.get("fscore")
-
-
-#: written into a job's folder when it fails (a .log file: the folder stays re-runnable, see RunFolder)
-FAILURE_FILE = "livepose-error.log"
 
 
 def _record_failure(out_dir: str, exc: Exception) -> None:
@@ -75,6 +75,54 @@ def _record_failure(out_dir: str, exc: Exception) -> None:
             fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {type(exc).__name__}: {exc}\n")
     except OSError:
         pass  # the folder itself is what failed: the log line above is the record
+
+
+class SweepFailures:
+    """Hydra callback (configs/run.yaml ``hydra.callbacks``): after a sweep, the job folders that failed.
+
+    Why: joblib and SLURM run each job in a process of its own, so a job's error never
+    reaches the submitting command, whose exit status said "all went well" while runs
+    were missing. The jobs leave :data:`FAILURE_FILE` in their folder (any launcher, any
+    machine sharing the folder); after the sweep this scans ``hydra.sweep.dir`` for those
+    written or appended to since the sweep started, and ``livepose run`` exits with status 1
+    naming them.
+    """
+
+    #: job folders that failed in the sweeps of this process (read by :func:`main`)
+    failed: list = []
+
+    def __init__(self, **_: Any) -> None:
+        self._before: Optional[dict] = None
+
+    @staticmethod
+    def _logs(config: Any) -> dict:
+        """FAILURE_FILE path -> (size, mtime ns) of every one under the sweep folder now."""
+        from pathlib import Path
+
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        if not sweep_dir.is_dir():
+            return {}
+        out = {}
+        for p in sweep_dir.rglob(FAILURE_FILE):
+            st = p.stat()
+            out[p] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def on_multirun_start(self, config: Any, **_: Any) -> None:
+        self._before = self._logs(config)  # failures of earlier submissions are not this sweep's
+        SweepFailures.failed = []
+
+    def on_multirun_end(self, config: Any, **_: Any) -> None:
+        if self._before is None:
+            return
+        now = self._logs(config)
+        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items() if self._before.get(p) != stamp)
+
+    # the job-side hooks hydra calls too (nothing to do there)
+    def on_run_start(self, config: Any, **_: Any) -> None: ...
+    def on_run_end(self, config: Any, **_: Any) -> None: ...
+    def on_job_start(self, config: Any, **_: Any) -> None: ...
+    def on_job_end(self, config: Any, job_return: Any, **_: Any) -> None: ...
 
 
 def methods_help() -> str:
@@ -107,7 +155,17 @@ def main(argv: list[str]) -> int:
         print(methods_help() + "\n", flush=True)
     check_group_names(argv)
     errors: list = []
+    SweepFailures.failed = []
     hydra_app("run", lambda cfg: run_task(cfg, errors), argv, "livepose run")
+    failed = SweepFailures.failed
+    if failed:  # a sweep: every failed job, whichever process ran it
+        import sys
+
+        shown = failed[:20]
+        more = f"\n  ... and {len(failed) - len(shown)} more" if len(failed) > len(shown) else ""
+        print(f"livepose run: {len(failed)} job(s) of this sweep failed (the others went on); each folder's "
+              f"{FAILURE_FILE} says why:\n  " + "\n  ".join(shown) + more, file=sys.stderr, flush=True)
+        return 1
     if errors:
         raise errors[0]
     return 0

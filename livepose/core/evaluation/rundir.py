@@ -15,7 +15,10 @@ from typing import Any, Optional, Sequence
 
 from livepose.core.errors import DataFormatError
 
-__all__ = ["RunDir", "find_runs", "read_metrics", "read_checkpoints", "read_events"]
+__all__ = ["RunDir", "find_runs", "folders_without_result", "FAILURE_FILE", "read_metrics", "read_checkpoints", "read_events"]
+
+#: written into a job's folder when ``livepose run`` fails there (a .log file: the folder stays re-runnable)
+FAILURE_FILE = "livepose-error.log"
 
 REQUIRED_METRICS_KEYS = ("method", "strategy")
 #: checkpoints.csv columns that hold text, not numbers (unscored: why a checkpoint was not scored)
@@ -180,3 +183,42 @@ def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
     if not paths:
         raise DataFormatError(f"no metrics.json under {', '.join(str(d) for d in dirs)} (run `livepose run` first)")
     return [RunDir.read(p) for p in paths]
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError as exc:
+        return f"(unreadable: {exc})"
+    return lines[-1][:300] if lines else "(empty)"
+
+
+def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]:
+    """Job folders under ``dirs`` whose last attempt left no result: (folder, why), sorted.
+
+    Why: a table averages the runs it finds; a job that failed, was killed or is still
+    running has no metrics.json and would be missing without a word. A job folder is one
+    with Hydra's ``.hydra`` record or a :data:`FAILURE_FILE`; it counts when it has no
+    metrics.json, or when its error log is newer than its metrics.json (a later attempt
+    failed; the older result is still in the table).
+    """
+    folders: set[Path] = set()
+    for d in dirs:
+        p = Path(d)
+        if not p.is_dir():
+            continue
+        folders.update(q.parent for q in p.rglob(".hydra") if q.is_dir())
+        folders.update(q.parent for q in p.rglob(FAILURE_FILE))
+        if (p / ".hydra").is_dir() or (p / FAILURE_FILE).is_file():
+            folders.add(p)
+    out = []
+    for folder in sorted(folders):
+        metrics, error = folder / "metrics.json", folder / FAILURE_FILE
+        if not metrics.is_file():
+            why = f"failed: {_last_line(error)}" if error.is_file() else "no metrics.json (killed, still running, or never started)"
+        elif error.is_file() and error.stat().st_mtime_ns > metrics.stat().st_mtime_ns:
+            why = f"its last attempt failed (the older result is used): {_last_line(error)}"
+        else:
+            continue
+        out.append((folder, why))
+    return out

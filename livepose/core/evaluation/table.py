@@ -13,7 +13,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from livepose.core.evaluation.metrics import METRIC_KEYS
 
-__all__ = ["COLUMNS", "TABLE2_COLUMNS", "REFERENCE_STRATEGIES", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records", "variant_labels", "run_inputs",
+__all__ = ["COLUMNS", "TABLE2_COLUMNS", "scored_scenes", "scene_mismatches", "REFERENCE_STRATEGIES", "STRATEGY_LABELS", "aggregate_rows", "format_table", "table_records", "variant_labels", "run_inputs",
            "scenes_cell"]
 
 #: (header, key, better) of the Table 1 columns; better is "min", "max" or None (not ranked)
@@ -240,6 +240,37 @@ TABLE2_COLUMNS: tuple[tuple[str, str, Optional[str]], ...] = (
 )
 
 
+def scored_scenes(row: Mapping[str, Any]) -> Optional[frozenset]:
+    """The scenes a row's means are taken over (:func:`aggregate_rows` rows; None for a single run's metrics)."""
+    if "scenes" not in row:
+        return None
+    unscored = set(filter(None, str(row.get("unscored_scenes") or "").split(";")))
+    return frozenset(s for s in str(row["scenes"]).split(";") if s and s not in unscored)
+
+
+def scene_mismatches(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Per method whose rows average different scenes: a sentence naming each row's count and what it lacks.
+
+    Why: the ranks compare means, and a mean over 98 scenes is not comparable with one over
+    100 (a failed job, a scene one strategy could not score); such a method's rows are not ranked.
+    """
+    out = []
+    for method in OrderedDict.fromkeys(str(r.get("method", "?")) for r in rows):
+        group = [r for r in rows if str(r.get("method", "?")) == method and scored_scenes(r) is not None]
+        sets = [scored_scenes(r) for r in group]
+        if len(set(sets)) <= 1:
+            continue
+        union = frozenset().union(*sets)
+        parts = []
+        for r, have in zip(group, sets):
+            label = STRATEGY_LABELS.get(str(r.get("strategy")), str(r.get("strategy"))) + (f" [{r['variant']}]" if r.get("variant") else "")
+            lacks = sorted(union - have)
+            parts.append(f"{label} {len(have)}" + (f" (lacks {', '.join(lacks[:5])}{' ...' if len(lacks) > 5 else ''})" if lacks else ""))
+        out.append(f"{method}: its rows average different scenes ({'; '.join(parts)}), so they are not ranked; "
+                   "run the missing jobs, or report the folders of the common scenes")
+    return out
+
+
 def _ranks(group: Sequence[dict[str, Any]], columns) -> dict[tuple[int, str], int]:
     """(row id, key) -> 1 (best) or 2 (second best) per ranked column; ties as printed share a rank.
 
@@ -247,8 +278,8 @@ def _ranks(group: Sequence[dict[str, Any]], columns) -> dict[tuple[int, str], in
     least two distinct printed values do.
     """
     out: dict[tuple[int, str], int] = {}
-    if len(group) < 2:
-        return out
+    if len(group) < 2 or len({s for s in (scored_scenes(r) for r in group) if s is not None}) > 1:
+        return out  # rows that average different scenes are not ranked (table_note says why)
     for _, key, better in columns:
         if better is None:
             continue
