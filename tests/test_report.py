@@ -227,6 +227,38 @@ def test_report_errors_name_the_file(tmp_path, capsys):
     assert "events.jsonl" in err and "line 2" in err
 
 
+@pytest.mark.parametrize("field,value,expected", [
+    ("fscore", "NaN", "is nan: expected a finite number or null"),
+    ("acc", "Infinity", "is inf: expected a finite number or null"),
+    ("fscore", "1.7", "must lie in [0, 1]"),
+    ("recall", "-0.1", "must lie in [0, 1]"),
+    ("chamfer", "-2", "must be >= 0"),
+    ("latency_update_ms", "-5", "must be >= 0"),
+    ("n_checkpoints", "2.5", "must be a whole number"),
+])
+def test_impossible_metrics_are_errors_naming_the_field_not_unscored_runs(tmp_path, capsys, field, value, expected):
+    """A NaN F-score once read as "unscored" (and an F-score of 1.7 as a score): never silently."""
+    run = _write_run(tmp_path / "r", "deintegrate")
+    text = (run / "metrics.json").read_text()
+    data = json.loads(text)
+    data[field] = "__X__"
+    (run / "metrics.json").write_text(json.dumps(data).replace('"__X__"', value))
+    assert cli(["report", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "metrics.json" in err and repr(field) in err and expected in err
+
+
+@pytest.mark.parametrize("cell,expected", [("nan", "expected a finite number or an empty cell"),
+                                           ("inf", "expected a finite number or an empty cell"),
+                                           ("1.5", "expected a fraction in [0, 1]")])
+def test_impossible_checkpoint_cells_are_errors_naming_line_and_column(tmp_path, capsys, cell, expected):
+    run = _write_run(tmp_path / "r", "deintegrate")
+    (run / "checkpoints.csv").write_text(f"t,fscore,kinds\n10,0.5,new\n20,{cell},new\n")
+    assert cli(["report", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "checkpoints.csv" in err and "line 3" in err and "'fscore'" in err and expected in err
+
+
 def test_old_run_variant_comes_from_hydras_copy_and_an_unreadable_copy_is_named(tmp_path):
     from livepose.core.evaluation.rundir import RunDir
 

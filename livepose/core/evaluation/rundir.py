@@ -49,6 +49,11 @@ _TEXT_FIELDS = ("method", "strategy", "integration", "dataset", "scene", "posest
 _NUMBER_FIELDS = ("acc", "comp", "chamfer", "prec", "recall", "fscore", "latency_new_ms", "latency_update_ms",
                   "n_frames", "n_checkpoints", "n_unscored_checkpoints")
 _MAPPING_FIELDS = ("method_config", "filter", "fingerprint_inputs")
+_UNIT_FIELDS = ("prec", "recall", "fscore")
+_COUNT_FIELDS = ("n_frames", "n_checkpoints", "n_unscored_checkpoints")
+_NON_NEGATIVE_FIELDS = ("acc", "comp", "chamfer", "latency_new_ms", "latency_update_ms", *_COUNT_FIELDS)
+#: checkpoints.csv columns that are fractions in [0, 1]
+_UNIT_COLUMNS = ("prec", "recall", "fscore")
 
 
 def _check_types(path: Path, data: dict[str, Any]) -> None:
@@ -63,6 +68,17 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
         v = data.get(k)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
             raise DataFormatError(f"{path}: field {k!r} must be a number or null, got {json.dumps(v)[:60]}")
+        if v is None:
+            continue
+        if not math.isfinite(v):  # livepose writes null for a metric it could not compute, never NaN / Infinity
+            raise DataFormatError(f"{path}: field {k!r} is {v!r}: expected a finite number or null (a missing metric is "
+                                  "null); the file is corrupt or was edited")
+        if k in _UNIT_FIELDS and not 0.0 <= v <= 1.0:
+            raise DataFormatError(f"{path}: field {k!r} must lie in [0, 1] (a fraction), got {v!r}")
+        if k in _NON_NEGATIVE_FIELDS and v < 0:
+            raise DataFormatError(f"{path}: field {k!r} must be >= 0 (a distance, a latency or a count), got {v!r}")
+        if k in _COUNT_FIELDS and v != int(v):
+            raise DataFormatError(f"{path}: field {k!r} must be a whole number, got {v!r}")
     for k in _MAPPING_FIELDS:
         v = data.get(k)
         if v is not None and not isinstance(v, dict):
@@ -70,10 +86,16 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
 
 
 def _float(value: str) -> Optional[float]:
+    """A CSV cell as a float; "" is None (livepose writes an empty cell for a missing value).
+
+    NaN and infinities are refused (ValueError): the runner never writes them, so they mean a
+    corrupt or edited file, and reading them as "unscored" would hide it."""
     if value is None or value == "":
         return None
     v = float(value)
-    return v if math.isfinite(v) else None
+    if not math.isfinite(v):
+        raise ValueError(value)
+    return v
 
 
 def read_checkpoints(path: Path) -> list[dict[str, Any]]:
@@ -93,7 +115,10 @@ def read_checkpoints(path: Path) -> list[dict[str, Any]]:
                     try:
                         row[k] = int(v) if k == "t" else _float(v)
                     except (TypeError, ValueError):
-                        raise DataFormatError(f"{path}: line {n}: field {k!r}: expected a number, got {v!r}") from None
+                        raise DataFormatError(f"{path}: line {n}: field {k!r}: expected a finite number or an empty cell, "
+                                              f"got {v!r}") from None
+                    if k in _UNIT_COLUMNS and row[k] is not None and not 0.0 <= row[k] <= 1.0:
+                        raise DataFormatError(f"{path}: line {n}: field {k!r}: expected a fraction in [0, 1], got {v!r}")
                 if row.get("t") is None:
                     raise DataFormatError(f"{path}: line {n}: field 't': expected the checkpoint's time step")
                 rows.append(row)
