@@ -1,15 +1,15 @@
 """Trimming: score only the predicted geometry that some camera saw (as Atlas and NeuralRecon do).
 
 The predicted mesh is rendered into the cameras of the frames used up to t (current
-poses) with Open3D's ``RaycastingScene`` (CPU ray casting, no OpenGL), and those depth
-maps are re-fused with the core TSDF at the evaluation voxel size; the marching-cubes
+poses) with a CPU z-buffer (:mod:`livepose.core.evaluation.render`: the depth a ray cast
+through each pixel centre returns, no OpenGL), and those depth maps are re-fused with the core TSDF at the evaluation voxel size; the marching-cubes
 mesh of that volume is what gets scored. Surfaces that no camera looked at (a learned
 method's hole filling behind walls, geometry outside every frustum) vanish, and the
 predicted surface goes through the same fusion as the ground truth.
 
 Speed: between checkpoints only the views whose render changed are re-fused
-(:meth:`MeshTrimmer.update`, exact because the core TSDF sums integers); the rays of
-all cameras are cast in batches, at a reduced resolution
+(:meth:`MeshTrimmer.update`, exact because the core TSDF sums integers); the views
+are rendered at a reduced resolution
 (``scale``, default 1/4): at 3 m a pixel of a 540 px wide image downscaled 4x covers
 about 2.4 cm, still finer than the 4 cm voxels that are fused, so the trimmed mesh
 barely changes (docs/evaluation.md has the measurement).
@@ -17,6 +17,7 @@ barely changes (docs/evaluation.md has the measurement).
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any, Iterator, Optional, Sequence
 
@@ -86,46 +87,33 @@ def camera_rays(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], pixels: Op
 
 
 def iter_depths(
-    mesh: Any, cameras: Sequence[Camera], batch_rays: int = 2_000_000, pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
-    threads: int = 0,
+    mesh: Any, cameras: Sequence[Camera], pixels: Optional[Sequence[Optional[np.ndarray]]] = None, threads: int = 1,
 ) -> Iterator[np.ndarray]:
     """Yield, per camera, ``mesh`` (trimesh) rendered as (H, W) float32 z-depth, 0 = no hit.
 
-    One ``RaycastingScene`` is built; rays of several cameras are cast together, at most
-    ``batch_rays`` at a time. ``pixels[i]`` (flat pixel indices, or None for all) casts
-    only those rays of camera i and yields their depths, (n,) float32: each ray is the
-    one a full render casts, so the values are the same. ``threads``: Open3D's ray-casting
-    threads (0 = all cores).
+    The z-buffer renderer of :mod:`livepose.core.evaluation.render`: each pixel gets the
+    depth of the nearest triangle its centre ray meets (:func:`camera_rays`' rays).
+    ``pixels[i]`` (flat pixel indices, or None for all) renders only those pixels of
+    camera i and yields their depths, (n,) float32, the values a full render gives them.
+    ``threads`` > 1 (0: all cores) renders that many views at a time (the renderer
+    releases the GIL); the results do not depend on it.
     """
+    from livepose.core.evaluation.render import MeshForRendering, render_depth
+
     if len(cameras) == 0:
         return
     pixels = [None] * len(cameras) if pixels is None else list(pixels)
-    if len(mesh.faces) == 0:
-        for (_, _, hw), pix in zip(cameras, pixels):
-            yield np.zeros(hw if pix is None else len(pix), dtype=np.float32)
+    prepared = MeshForRendering(mesh.vertices, mesh.faces)
+    jobs = [(K, P, hw, pix) for (K, P, hw), pix in zip(cameras, pixels)]
+    n_threads = (os.cpu_count() or 1) if threads == 0 else int(threads)
+    if n_threads <= 1 or len(jobs) < 2:
+        for K, P, hw, pix in jobs:
+            yield render_depth(prepared, K, P, hw, pix)
         return
-    import open3d as o3d
+    from concurrent.futures import ThreadPoolExecutor
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
-    )
-    per_batch = max(1, batch_rays // max(h * w for _, _, (h, w) in cameras))
-    for b in range(0, len(cameras), per_batch):
-        chunk = cameras[b : b + per_batch]
-        chunk_pixels = pixels[b : b + per_batch]
-        rays = np.concatenate(
-            [camera_rays(K, P, hw, pix) for (K, P, hw), pix in zip(chunk, chunk_pixels)]
-        )
-        t_hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)["t_hit"].numpy()
-        t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
-        start = 0
-        for (_, _, (h, w)), pix in zip(chunk, chunk_pixels):
-            n = h * w if pix is None else len(pix)
-            out = t_hit[start : start + n]
-            yield out.reshape(h, w) if pix is None else out
-            start += n
+    with ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="livepose-render") as pool:
+        yield from pool.map(lambda job: render_depth(prepared, *job), jobs)
 
 
 def render_depths(mesh: Any, cameras: Sequence[Camera]) -> list[np.ndarray]:
@@ -349,19 +337,16 @@ class MeshTrimmer:
         voxel_size, trunc_voxels, max_depth: as the live ground truth (so the predicted
             surface is fused exactly like the GT depth).
         scale: render resolution relative to each frame (1 = full size).
-        batch_rays: cast at most this many rays in one call (bounds memory).
-        threads: Open3D's ray-casting threads (0 = all cores; the evaluator passes
-            ``eval.workers``, 1 by default: on a shared machine one thread casts the same
-            rays for less CPU time than several that wait for each other).
+        threads: views rendered at a time (0 = all cores; the evaluator passes
+            ``eval.workers``, 1 by default, like its TSDF updates and KD-tree queries).
     """
 
     def __init__(self, voxel_size: float = 0.04, trunc_voxels: float = 3.0, max_depth: float = 3.0, scale: float = 0.25,
-                 batch_rays: int = 2_000_000, threads: int = 0) -> None:
+                 threads: int = 0) -> None:
         if not 0 < scale <= 1:
             raise ValueError(f"trim scale: expected 0 < scale <= 1, got {scale}")
         self.voxel_size, self.trunc_voxels, self.max_depth = float(voxel_size), float(trunc_voxels), float(max_depth)
         self.scale = float(scale)
-        self.batch_rays = int(batch_rays)
         if int(threads) != threads or threads < 0:
             raise ValueError(f"trim threads: expected 0 (all cores) or a positive integer, got {threads!r}")
         self.threads = int(threads)
@@ -389,7 +374,7 @@ class MeshTrimmer:
         t0 = time.perf_counter()
         vol = self._new_volume()
         render_s = fuse_s = 0.0
-        depths = iter_depths(mesh, cameras, self.batch_rays, threads=self.threads)
+        depths = iter_depths(mesh, cameras, threads=self.threads)
         for K, P, _ in cameras:
             r0 = time.perf_counter()
             depth = next(depths)
@@ -484,7 +469,7 @@ class MeshTrimmer:
         cams = [views[k] for k in keys]
         render_s = fuse_s = 0.0
         n_refused = 0
-        depths = iter_depths(mesh, cams, self.batch_rays, pixels, self.threads)
+        depths = iter_depths(mesh, cams, pixels, self.threads)
         for key, (K, P, _), pix in zip(keys, cams, pixels):
             r0 = time.perf_counter()
             depth = next(depths)

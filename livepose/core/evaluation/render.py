@@ -1,0 +1,250 @@
+"""Depth rendering of a triangle mesh into pinhole cameras (the trim's renderer), on the CPU.
+
+Why a z-buffer and not ray casting: the trim renders the predicted mesh into hundreds of
+small views per checkpoint (135x90 for the 540x360 sample). Casting one ray per pixel
+through a BVH (Open3D's Embree scene, used before 2026-12-23) cost about 2.7 ms of CPU
+per view plus a BVH build per checkpoint; projecting the mesh once per view and filling
+the pixels each triangle covers costs about 0.9 ms on the same 65 k-triangle mesh, with
+the same hits: a pixel gets the z-depth of the nearest triangle its centre ray meets,
+exactly what a ray cast returns (Embree's float32 result differs by up to 3e-5 relative).
+
+Conventions: the ray of pixel (u, v) (0-based, centre at the integer coordinate) has the
+camera-frame direction ((u - cx) / fx, (v - cy) / fy, 1), so a hit's ray parameter is its
+z-depth. A ray is inside a triangle when it is on the same side of the three planes
+through the camera centre and each edge (non-strict, so an edge shared by two triangles
+is never a crack); its depth is where it meets the triangle's plane. Triangles wholly
+behind the camera are skipped; those that cross the camera plane are clipped at 0.1 mm
+for their pixel box (a surface closer to the camera centre than that is not drawn).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from numba import njit
+
+__all__ = ["MeshForRendering", "render_depth"]
+
+#: a triangle's part in front of z = _CLIP_Z (metres) decides the pixels it may cover
+_CLIP_Z = 1e-4
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _to_camera(R, p):
+    return (R[0, 0] * p[0] + R[0, 1] * p[1] + R[0, 2] * p[2] + R[0, 3],
+            R[1, 0] * p[0] + R[1, 1] * p[1] + R[1, 2] * p[2] + R[1, 3],
+            R[2, 0] * p[0] + R[2, 1] * p[1] + R[2, 2] * p[2] + R[2, 3])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _none_wanted(wanted, u_lo, u_hi, v_lo, v_hi, r0, r1, c0, c1):
+    """Whether no asked-for pixel centre lies in [u_lo, u_hi] x [v_lo, v_hi] (1 pixel wider)."""
+    x0 = max(c0, int(np.floor(max(u_lo, c0 - 1.0))) - 1)
+    x1 = min(c1 - 1, int(np.ceil(min(u_hi, c1 + 1.0))) + 1)
+    y0 = max(r0, int(np.floor(max(v_lo, r0 - 1.0))) - 1)
+    y1 = min(r1 - 1, int(np.ceil(min(v_hi, r1 + 1.0))) + 1)
+    if x0 > x1 or y0 > y1:
+        return True
+    return wanted[y1 + 1, x1 + 1] - wanted[y0, x1 + 1] - wanted[y1 + 1, x0] + wanted[y0, x0] == 0
+
+
+@njit(cache=True, nogil=True)
+def _render(corners, cell_start, cell_lo, cell_hi, world_to_cam, K, height, width, box, wanted, out):
+    """Fill ``out`` (height, width) float32 with the nearest z-depth (0: no surface) in rows box[0] .. box[1] - 1
+    and columns box[2] .. box[3] - 1 (the rest stays 0).
+
+    ``corners`` (F, 3, 3): each face's corners, grouped by cell (faces cell_start[k] ..
+    cell_start[k + 1] - 1 of cell k, whose corners lie in the box cell_lo[k] .. cell_hi[k]):
+    a cell wholly behind the camera or whose projection misses the pixel box is skipped.
+    ``wanted`` (height + 1, width + 1) int32: the summed-area table of the pixels asked
+    for (all ones for a full render); a cell or face whose pixel box holds none is skipped.
+    """
+    R = world_to_cam
+    fx = K[0, 0]
+    fy = K[1, 1]
+    cx = K[0, 2]
+    cy = K[1, 2]
+    r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
+    zbuf = np.full((height, width), np.inf)
+    corner = np.empty(3)
+    for k in range(cell_start.shape[0] - 1):
+        # the cell's box: skipped when all 8 corners are behind the camera, or all project past one side of
+        # the pixel box, or (all in front) the pixels they span hold none asked for
+        behind = 0
+        left = right = top = bottom = 0
+        u_lo = np.inf
+        u_hi = -np.inf
+        v_lo = np.inf
+        v_hi = -np.inf
+        for m in range(8):
+            corner[0] = cell_hi[k, 0] if m & 1 else cell_lo[k, 0]
+            corner[1] = cell_hi[k, 1] if m & 2 else cell_lo[k, 1]
+            corner[2] = cell_hi[k, 2] if m & 4 else cell_lo[k, 2]
+            X, Y, Z = _to_camera(R, corner)
+            if Z <= 0.0:
+                behind += 1
+                continue
+            u = fx * X / Z + cx
+            v = fy * Y / Z + cy
+            left += u < c0 - 0.5
+            right += u > c1 - 0.5
+            top += v < r0 - 0.5
+            bottom += v > r1 - 0.5
+            u_lo, u_hi, v_lo, v_hi = min(u_lo, u), max(u_hi, u), min(v_lo, v), max(v_hi, v)
+        if behind == 8 or (behind == 0 and (left == 8 or right == 8 or top == 8 or bottom == 8)):
+            continue
+        if behind == 0 and _none_wanted(wanted, u_lo, u_hi, v_lo, v_hi, r0, r1, c0, c1):
+            continue
+        for f in range(cell_start[k], cell_start[k + 1]):
+            Ax, Ay, Az = _to_camera(R, corners[f, 0])
+            Bx, By, Bz = _to_camera(R, corners[f, 1])
+            Cx, Cy, Cz = _to_camera(R, corners[f, 2])
+            if Az <= 0.0 and Bz <= 0.0 and Cz <= 0.0:
+                continue
+            if Az > 0.0 and Bz > 0.0 and Cz > 0.0:
+                ua, va = fx * Ax / Az + cx, fy * Ay / Az + cy
+                ub, vb = fx * Bx / Bz + cx, fy * By / Bz + cy
+                uc, vc = fx * Cx / Cz + cx, fy * Cy / Cz + cy
+                u_lo, u_hi = min(ua, ub, uc), max(ua, ub, uc)
+                v_lo, v_hi = min(va, vb, vc), max(va, vb, vc)
+            else:  # crosses the camera plane: the box of its part in front of _CLIP_Z
+                u_lo = np.inf
+                u_hi = -np.inf
+                v_lo = np.inf
+                v_hi = -np.inf
+                for e in range(3):
+                    if e == 0:
+                        px_, py_, pz_, qx_, qy_, qz_ = Ax, Ay, Az, Bx, By, Bz
+                    elif e == 1:
+                        px_, py_, pz_, qx_, qy_, qz_ = Bx, By, Bz, Cx, Cy, Cz
+                    else:
+                        px_, py_, pz_, qx_, qy_, qz_ = Cx, Cy, Cz, Ax, Ay, Az
+                    if pz_ >= _CLIP_Z:
+                        uu = fx * px_ / pz_ + cx
+                        vv = fy * py_ / pz_ + cy
+                        u_lo, u_hi, v_lo, v_hi = min(u_lo, uu), max(u_hi, uu), min(v_lo, vv), max(v_hi, vv)
+                    if (pz_ - _CLIP_Z) * (qz_ - _CLIP_Z) < 0.0:
+                        t = (_CLIP_Z - pz_) / (qz_ - pz_)
+                        uu = fx * (px_ + t * (qx_ - px_)) / _CLIP_Z + cx
+                        vv = fy * (py_ + t * (qy_ - py_)) / _CLIP_Z + cy
+                        u_lo, u_hi, v_lo, v_hi = min(u_lo, uu), max(u_hi, uu), min(v_lo, vv), max(v_hi, vv)
+            if not (u_hi >= c0 - 0.5 and u_lo <= c1 - 0.5 and v_hi >= r0 - 0.5 and v_lo <= r1 - 0.5):
+                continue
+            # pixel centres in the box, widened by a hair so that rounding never drops a covered one
+            x0 = max(c0, int(np.ceil(max(u_lo, c0 - 1.0) - 1e-6)))
+            x1 = min(c1 - 1, int(np.floor(min(u_hi, c1 + 1.0) + 1e-6)))
+            y0 = max(r0, int(np.ceil(max(v_lo, r0 - 1.0) - 1e-6)))
+            y1 = min(r1 - 1, int(np.floor(min(v_hi, r1 + 1.0) + 1e-6)))
+            if x0 > x1 or y0 > y1:
+                continue
+            if wanted[y1 + 1, x1 + 1] - wanted[y0, x1 + 1] - wanted[y1 + 1, x0] + wanted[y0, x0] == 0:
+                continue
+            e1x, e1y, e1z = Bx - Ax, By - Ay, Bz - Az
+            e2x, e2y, e2z = Cx - Ax, Cy - Ay, Cz - Az
+            nx = e1y * e2z - e1z * e2y
+            ny = e1z * e2x - e1x * e2z
+            nz = e1x * e2y - e1y * e2x
+            nA = nx * Ax + ny * Ay + nz * Az
+            # planes through the camera centre and each edge: A x B, B x C, C x A
+            abx, aby, abz = Ay * Bz - Az * By, Az * Bx - Ax * Bz, Ax * By - Ay * Bx
+            bcx, bcy, bcz = By * Cz - Bz * Cy, Bz * Cx - Bx * Cz, Bx * Cy - By * Cx
+            cax, cay, caz = Cy * Az - Cz * Ay, Cz * Ax - Cx * Az, Cx * Ay - Cy * Ax
+            for py in range(y0, y1 + 1):
+                dy = (py - cy) / fy
+                for px in range(x0, x1 + 1):
+                    dx = (px - cx) / fx
+                    s1 = abx * dx + aby * dy + abz
+                    s2 = bcx * dx + bcy * dy + bcz
+                    s3 = cax * dx + cay * dy + caz
+                    if not ((s1 >= 0.0 and s2 >= 0.0 and s3 >= 0.0) or (s1 <= 0.0 and s2 <= 0.0 and s3 <= 0.0)):
+                        continue
+                    den = nx * dx + ny * dy + nz
+                    if den == 0.0:  # the ray lies in the triangle's plane (or the triangle is degenerate)
+                        continue
+                    z = nA / den
+                    if z > 0.0 and z < zbuf[py, px]:
+                        zbuf[py, px] = z
+    for py in range(r0, r1):
+        for px in range(c0, c1):
+            z = zbuf[py, px]
+            out[py, px] = np.float32(z) if z < np.inf else np.float32(0.0)
+
+
+class MeshForRendering:
+    """A mesh prepared once for many :func:`render_depth` calls: face corners grouped by ``cell_m`` cells.
+
+    Why: a partial re-render (a few hundred pixels of a view) would otherwise visit every
+    triangle; with the faces grouped by cell (of their first corner) and each cell's box,
+    the cells a view cannot see are skipped whole (on a 65 k-triangle hololens mesh: 0.9 ms
+    a 135x90 view, 0.2 ms for a strip of 80 pixels).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell_m: float = 0.25) -> None:
+        v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+        if len(f) == 0:
+            self.corners = np.zeros((0, 3, 3))
+            self.cell_start = np.zeros(1, dtype=np.int64)
+            self.cell_lo = self.cell_hi = np.zeros((0, 3))
+            return
+        cell = np.floor(v[f[:, 0]] / cell_m).astype(np.int64)
+        cell -= cell.min(axis=0)
+        dims = cell.max(axis=0) + 1
+        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        self.cell_start = np.r_[starts, len(key)].astype(np.int64)
+        self.corners, self.cell_lo, self.cell_hi = _group(v, f, order, self.cell_start)
+
+
+@njit(cache=True, nogil=True)
+def _group(v, f, order, cell_start):
+    """(F, 3, 3) corners of the faces in ``order``, and each cell's (C, 3) min / max corner."""
+    n_cells = cell_start.shape[0] - 1
+    corners = np.empty((order.shape[0], 3, 3))
+    lo = np.full((n_cells, 3), np.inf)
+    hi = np.full((n_cells, 3), -np.inf)
+    for k in range(n_cells):
+        for i in range(cell_start[k], cell_start[k + 1]):
+            face = order[i]
+            for j in range(3):
+                for a in range(3):
+                    x = v[f[face, j], a]
+                    corners[i, j, a] = x
+                    lo[k, a] = min(lo[k, a], x)
+                    hi[k, a] = max(hi[k, a], x)
+    return corners, lo, hi
+
+
+def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tuple[int, int],
+                 pixels: Optional[np.ndarray] = None) -> np.ndarray:
+    """The mesh seen by one camera.
+
+    Args:
+        mesh: the triangles (:class:`MeshForRendering`, world metres).
+        K: (3, 3) intrinsics; pose: (4, 4) camera-to-world (metres, OpenCV axes); hw: (H, W).
+        pixels: flat pixel indices to render (None: all): only their rows and columns'
+            box is filled, and their values are those of a full render.
+    Returns:
+        (H, W) float32 z-depth (0 = no surface), or (n,) for ``pixels``.
+    """
+    h, w = int(hw[0]), int(hw[1])
+    out = np.zeros((h, w), dtype=np.float32)
+    if pixels is not None and len(pixels) == 0:
+        return np.zeros(0, dtype=np.float32)
+    mask = np.ones((h, w), dtype=np.int32)
+    if pixels is None:
+        box = np.array([0, h, 0, w], dtype=np.int64)
+    else:
+        r, c = np.divmod(np.asarray(pixels, dtype=np.int64), w)
+        box = np.array([r.min(), r.max() + 1, c.min(), c.max() + 1], dtype=np.int64)
+        mask[:] = 0
+        mask.reshape(-1)[pixels] = 1
+    wanted = np.zeros((h + 1, w + 1), dtype=np.int32)  # summed-area table of the pixels asked for
+    wanted[1:, 1:] = mask.cumsum(0, dtype=np.int32).cumsum(1, dtype=np.int32)
+    if len(mesh.corners):
+        _render(mesh.corners, mesh.cell_start, mesh.cell_lo, mesh.cell_hi, np.ascontiguousarray(np.linalg.inv(pose)),
+                np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
+    return out if pixels is None else out.reshape(-1)[pixels]
