@@ -613,3 +613,26 @@ def test_replace_depth_equals_the_two_updates_for_random_edits(frames, seed):
         ref.integrate(nxt, K, p)
         assert_same_volume(vol, ref)
         cur = nxt
+
+
+def test_a_one_row_colour_frame_is_fused_with_its_colours_and_replaced_exactly(frames):
+    """A (1, W) frame of a colour volume: integrate averages its colours (it once took the
+    one-row image for the no-colour placeholder and left every voxel black), and
+    replace_depth leaves what deintegrate + integrate leave."""
+    d, c, p = frames[0]
+    row = 30
+    d1, c1 = d[row:row + 1].copy(), c[row:row + 1].copy()
+    k1 = K.copy()
+    k1[1, 2] -= row  # the same rays as row 30 of the full frame
+    vol = new_volume(block_size=4)
+    vol.integrate(d1, k1, p, color=c1)
+    assert vol.n_blocks > 0 and vol.voxel_colors().max() > 0
+    ref = vol.copy()
+    d2 = d1.copy()
+    d2[0, 10:30] *= 0.9
+    c2 = c1.copy()
+    c2[0, 40:50] = 7
+    vol.replace_depth(d1, d2, k1, p, old_color=c1, new_color=c2)
+    ref.deintegrate(d1, k1, p, color=c1)
+    ref.integrate(d2, k1, p, color=c2)
+    assert_same_volume(vol, ref)

@@ -318,7 +318,7 @@ class TSDFVolume:
     def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
         projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
         color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int32)
-        use_color = self._color_sum is not None and c.shape[0] > 1
+        use_color = self._color_sum is not None  # _prepare requires the (H, W, 3) image then (even H = 1)
         stats = np.zeros((slots.shape[0], 4), dtype=np.int64)
 
         def job(start: int, stop: int) -> None:
