@@ -414,3 +414,21 @@ def test_the_report_names_job_folders_that_hold_no_result(tmp_path, capsys):
     assert cli(["report", str(only)]) == 1
     err = capsys.readouterr().err
     assert "no metrics.json" in err and f"{only / 'failed'} (failed: x ConfigError: bad)" in err
+
+
+def test_a_reference_row_over_fewer_scenes_leaves_table_1_ranked_and_says_so_only_in_table_2(tmp_path):
+    """Table 1 never ranks its reference rows (from scratch), so one that lacks a scene must not
+    make the caption claim the method's rows are not ranked while the online rows are bold;
+    Table 2 ranks every row, so there the caption and the missing marks agree."""
+    for scene in ("s1", "s2"):
+        for s in ("no_updates", "reintegrate", "deintegrate", "from_scratch"):
+            if (scene, s) != ("s2", "from_scratch"):
+                _write_run(tmp_path / "runs" / scene / s, s, scene=scene)
+    assert cli(["report", str(tmp_path / "runs")]) == 0
+    md = (tmp_path / "runs" / "table.md").read_text()
+    assert "**0.596**" in md.split("\n\n")[0]  # the online rows average the same scenes: ranked
+    assert "Not ranked" not in md
+    assert cli(["report", "--table", "2", str(tmp_path / "runs"), "--out", str(tmp_path / "t2")]) == 0
+    md2 = (tmp_path / "t2" / "table.md").read_text()
+    assert "**" not in md2.split("\n\n")[0].replace("**rgbd**", "")
+    assert "Not ranked: rgbd: its rows average different scenes" in md2 and "From scratch 1 (lacks dvmvs:s2)" in md2

@@ -207,10 +207,11 @@ def missing_note(missing: Sequence[tuple[Path, str]], limit: int = 20) -> str:
     return f"Job folders without a result, not in the table ({len(missing)}): " + "; ".join(items) + more + "."
 
 
-def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = (), missing: Sequence[tuple[Path, str]] = ()) -> str:
+def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = (), missing: Sequence[tuple[Path, str]] = (),
+               table: int = 1) -> str:
     """The lines under the table: what was averaged, how the runs were evaluated (``runs``:
     their metrics.json), every row with null metrics, methods whose rows average different
-    scenes (not ranked), and the job folders that hold no result (``missing``)."""
+    scenes (not ranked in the layout ``table``), and the job folders that hold no result (``missing``)."""
     scenes = sorted({s for r in rows for s in r["scenes"].split(";")})
     counts = {(r["n_scored_scenes"], r["n_scenes"]) for r in rows}
     if counts == {(1, 1)} and len(scenes) == 1:
@@ -230,7 +231,7 @@ def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = (), mis
                  + (f" (scenes not averaged: {r['unscored_scenes'].replace(';', ', ')})" if r["unscored_scenes"] else "")
                  for r in nulls]
         note += "\nNull metrics (nothing was scored; not averaged, counted in Scenes): " + "; ".join(items) + "."
-    for line in scene_mismatches(rows):
+    for line in scene_mismatches(rows, table):
         note += f"\nNot ranked: {line}."
     if missing:
         note += "\n" + missing_note(missing)
@@ -258,7 +259,7 @@ def main(argv: list[str]) -> int:
     ensure_dir(out)
     rows = aggregate_rows([r.metrics for r in runs])
     table = format_table(rows, table=args.table)
-    note = table_note(rows, len(runs), [r.metrics for r in runs], missing)
+    note = table_note(rows, len(runs), [r.metrics for r in runs], missing, args.table)
     if missing:
         print(f"livepose report: {missing_note(missing)}", file=sys.stderr)
     write_text(out / "table.md", f"{table}\n\n{note}\n")

@@ -248,13 +248,17 @@ def scored_scenes(row: Mapping[str, Any]) -> Optional[frozenset]:
     return frozenset(s for s in str(row["scenes"]).split(";") if s and s not in unscored)
 
 
-def scene_mismatches(rows: Sequence[Mapping[str, Any]]) -> list[str]:
-    """Per method whose rows average different scenes: a sentence naming each row's count and what it lacks.
+def scene_mismatches(rows: Sequence[Mapping[str, Any]], table: int = 1) -> list[str]:
+    """Per method whose ranked rows average different scenes: a sentence naming each row's count and what it lacks.
 
     Why: the ranks compare means, and a mean over 98 scenes is not comparable with one over
     100 (a failed job, a scene one strategy could not score); such a method's rows are not ranked.
+    ``table``: the layout the rows are printed in; Table 1 never ranks its reference rows
+    (:data:`REFERENCE_STRATEGIES`), so they do not count there, Table 2 ranks every row.
     """
     out = []
+    if table == 1:
+        rows = [r for r in rows if str(r.get("strategy", "")) not in REFERENCE_STRATEGIES]
     for method in OrderedDict.fromkeys(str(r.get("method", "?")) for r in rows):
         group = [r for r in rows if str(r.get("method", "?")) == method and scored_scenes(r) is not None]
         sets = [scored_scenes(r) for r in group]
