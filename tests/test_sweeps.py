@@ -184,3 +184,25 @@ def test_slurm_partition_and_account_come_from_the_environment(monkeypatch):
 def test_a_missing_launcher_says_which_extra_brings_it(capsys):
     assert cli.main(["run", "-m", "hydra/launcher=nosuchlauncher"]) == 1
     assert "pip install 'livepose[cluster]'" in capsys.readouterr().err
+
+
+def test_a_refused_attempt_then_a_skip_of_the_finished_run_is_not_reported_as_failed(tmp_path):
+    """A folder's last attempt decides: a finished run, a refused attempt with other settings
+    (error log newer than metrics.json), then the original settings again (skipped as finished,
+    nothing rewritten): `livepose report` must not name the folder as failed, and a sweep that
+    only skipped it exits 0."""
+    from livepose.core.evaluation.rundir import folders_without_result
+
+    run = tmp_path / "r"
+    base = ["run", f"hydra.run.dir={run}", "strategy=deintegrate", *TINY]
+    assert cli.main(base) == 0
+    stamp = (run / "metrics.json").stat().st_mtime_ns
+    assert cli.main([*base, "method.voxel_size=0.1"]) == 1  # refused: the folder holds another config's result
+    assert "holds the finished result of other settings" in (run / "livepose-error.log").read_text()
+    ((_, why),) = folders_without_result([run])
+    assert why.startswith("its last attempt failed")
+    assert cli.main(base) == 0  # skipped
+    assert (run / "metrics.json").stat().st_mtime_ns == stamp
+    assert folders_without_result([run]) == []
+    sweep = ["run", "-m", f"hydra.sweep.dir={tmp_path}", "hydra.sweep.subdir=r", "strategy=deintegrate", *TINY]
+    assert cli.main(sweep) == 0

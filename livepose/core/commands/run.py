@@ -12,7 +12,7 @@ from typing import Any, Optional, Sequence
 
 import livepose.core.config  # noqa: F401  (registers the ${livepose_scene:...} resolver, in launcher workers too)
 from livepose.core.errors import LiveposeError, OutputError
-from livepose.core.evaluation.rundir import FAILURE_FILE  # the error log a failed job leaves in its folder
+from livepose.core.evaluation.rundir import FAILURE_FILE, RESOLVED, last_attempt_failed  # the error log a failed job leaves
 
 log = logging.getLogger("livepose.run")
 
@@ -56,6 +56,7 @@ def run_task(cfg: Any, errors: list) -> Any:
     except Exception as exc:  # a bug (a plugin's, or ours): recorded for the sweep's check, then raised as is
         _record_failure(out_dir, exc)
         raise
+    _record_resolved(out_dir)
     from livepose.core.evaluation import format_table
 
     skipped = " (skipped: it already holds the finished result of this config fingerprint)" if metrics.get("skipped") else ""
@@ -75,6 +76,24 @@ def _record_failure(out_dir: str, exc: Exception) -> None:
             fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {type(exc).__name__}: {exc}\n")
     except OSError:
         pass  # the folder itself is what failed: the log line above is the record
+
+
+def _record_resolved(out_dir: str) -> None:
+    """After an attempt that ended well (a finished run, or a skip of the finished one), close the
+    folder's error log with a :data:`RESOLVED` line: its failures are then history, for
+    ``livepose report`` and :class:`SweepFailures` (a skip rewrites nothing, so the log may be
+    newer than metrics.json)."""
+    import time
+    from pathlib import Path
+
+    path = Path(out_dir) / FAILURE_FILE
+    try:
+        if not path.is_file() or not last_attempt_failed(path):
+            return
+        with path.open("a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {RESOLVED} this attempt ended with the result in metrics.json\n")
+    except OSError:
+        pass  # the log stays as it was: report names the folder, the result is still in the table
 
 
 class SweepFailures:
@@ -116,7 +135,8 @@ class SweepFailures:
         if self._before is None:
             return
         now = self._logs(config)
-        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items() if self._before.get(p) != stamp)
+        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items()
+                                      if self._before.get(p) != stamp and last_attempt_failed(p))
 
     # the job-side hooks hydra calls too (nothing to do there)
     def on_run_start(self, config: Any, **_: Any) -> None: ...

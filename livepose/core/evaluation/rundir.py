@@ -15,10 +15,14 @@ from typing import Any, Optional, Sequence
 
 from livepose.core.errors import DataFormatError
 
-__all__ = ["RunDir", "find_runs", "folders_without_result", "FAILURE_FILE", "read_metrics", "read_checkpoints", "read_events"]
+__all__ = ["RunDir", "find_runs", "folders_without_result", "last_attempt_failed", "FAILURE_FILE", "RESOLVED", "read_metrics", "read_checkpoints", "read_events"]
 
 #: written into a job's folder when ``livepose run`` fails there (a .log file: the folder stays re-runnable)
 FAILURE_FILE = "livepose-error.log"
+
+#: how a line of :data:`FAILURE_FILE` that a later attempt which ended well appended starts (after
+#: its time stamp): the failures above it are history, the folder's result is current
+RESOLVED = "resolved:"
 
 REQUIRED_METRICS_KEYS = ("method", "strategy")
 #: checkpoints.csv columns that hold text, not numbers (unscored: why a checkpoint was not scored)
@@ -218,14 +222,21 @@ def _last_line(path: Path) -> str:
     return lines[-1][:300] if lines else "(empty)"
 
 
+def last_attempt_failed(error_log: Path) -> bool:
+    """Whether a job's :data:`FAILURE_FILE` ends with a failure (not with a later attempt's :data:`RESOLVED` line)."""
+    parts = _last_line(error_log).split(" ", 2)
+    return not (len(parts) == 3 and parts[2].startswith(RESOLVED))
+
+
 def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]:
     """Job folders under ``dirs`` whose last attempt left no result: (folder, why), sorted.
 
     Why: a table averages the runs it finds; a job that failed, was killed or is still
     running has no metrics.json and would be missing without a word. A job folder is one
     with Hydra's ``.hydra`` record or a :data:`FAILURE_FILE`; it counts when it has no
-    metrics.json, or when its error log is newer than its metrics.json (a later attempt
-    failed; the older result is still in the table).
+    metrics.json, or when its error log is newer than its metrics.json and does not end with
+    a :data:`RESOLVED` line (a later attempt failed; the older result is still in the table;
+    a skip of the finished run afterwards appends that line).
     """
     folders: set[Path] = set()
     for d in dirs:
@@ -241,7 +252,7 @@ def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]
         metrics, error = folder / "metrics.json", folder / FAILURE_FILE
         if not metrics.is_file():
             why = f"failed: {_last_line(error)}" if error.is_file() else "no metrics.json (killed, still running, or never started)"
-        elif error.is_file() and error.stat().st_mtime_ns > metrics.stat().st_mtime_ns:
+        elif error.is_file() and error.stat().st_mtime_ns > metrics.stat().st_mtime_ns and last_attempt_failed(error):
             why = f"its last attempt failed (the older result is used): {_last_line(error)}"
         else:
             continue
