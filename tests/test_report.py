@@ -432,3 +432,34 @@ def test_a_reference_row_over_fewer_scenes_leaves_table_1_ranked_and_says_so_onl
     md2 = (tmp_path / "t2" / "table.md").read_text()
     assert "**" not in md2.split("\n\n")[0].replace("**rgbd**", "")
     assert "Not ranked: rgbd: its rows average different scenes" in md2 and "From scratch 1 (lacks dvmvs:s2)" in md2
+
+
+def test_job_folders_of_other_commands_are_not_lost_runs_and_a_run_given_as_metrics_json_is_checked(tmp_path, capsys):
+    """`livepose report outputs` reads outputs/runs and outputs/train alike: a `livepose train`
+    folder (Hydra's .hydra says config_name: train) holds no metrics.json by design and is not a
+    lost run; a run folder given as its metrics.json is checked like the folder (its last attempt failed)."""
+    import os
+    import time
+
+    outputs = tmp_path / "outputs"
+    run = _write_run(outputs / "runs" / "r1", "deintegrate")
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "hydra.yaml").write_text("hydra:\n  job:\n    name: run\n    config_name: run\n")
+    train = outputs / "train" / "t1" / ".hydra"
+    train.mkdir(parents=True)
+    (train / "hydra.yaml").write_text("hydra:\n  job:\n    name: train\n    config_name: train\n")
+    killed = outputs / "runs" / "killed" / ".hydra"
+    killed.mkdir(parents=True)
+    (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: run\n    config_name: run\n")
+    assert cli(["report", str(outputs)]) == 0
+    md = (outputs / "table.md").read_text()
+    assert "Job folders without a result, not in the table (1):" in md and str(outputs / "runs" / "killed") in md
+    assert str(outputs / "train") not in md
+    log = run / "livepose-error.log"
+    log.write_text("2026-12-23 11:00:00 ConfigError: holds the finished result of other settings\n")
+    later = time.time() + 5
+    os.utime(log, (later, later))
+    capsys.readouterr()
+    assert cli(["report", str(run / "metrics.json"), "--out", str(tmp_path / "one")]) == 0
+    assert f"{run} (its last attempt failed" in (tmp_path / "one" / "table.md").read_text()
+    assert "its last attempt failed" in capsys.readouterr().err

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -228,12 +229,27 @@ def last_attempt_failed(error_log: Path) -> bool:
     return not (len(parts) == 3 and parts[2].startswith(RESOLVED))
 
 
+_CONFIG_NAME = re.compile(r"^\s*config_name:\s*['\"]?([\w.-]+)", re.MULTILINE)
+
+
+def _is_run_record(hydra_dir: Path) -> bool:
+    """Whether a ``.hydra`` folder records a ``livepose run`` job (its hydra.yaml's config_name is
+    ``run``), not another command's (``livepose train`` writes no metrics.json by design);
+    True when that cannot be read (a folder is named rather than lost)."""
+    try:
+        found = _CONFIG_NAME.search((hydra_dir / "hydra.yaml").read_text(errors="replace"))
+    except OSError:
+        return True
+    return found is None or found.group(1) == "run"
+
+
 def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]:
     """Job folders under ``dirs`` whose last attempt left no result: (folder, why), sorted.
 
     Why: a table averages the runs it finds; a job that failed, was killed or is still
     running has no metrics.json and would be missing without a word. A job folder is one
-    with Hydra's ``.hydra`` record or a :data:`FAILURE_FILE`; it counts when it has no
+    with Hydra's ``.hydra`` record of a ``livepose run`` job or a :data:`FAILURE_FILE` (a run
+    given as its metrics.json: that folder alone); it counts when it has no
     metrics.json, or when its error log is newer than its metrics.json and does not end with
     a :data:`RESOLVED` line (a later attempt failed; the older result is still in the table;
     a skip of the finished run afterwards appends that line).
@@ -241,11 +257,16 @@ def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]
     folders: set[Path] = set()
     for d in dirs:
         p = Path(d)
+        if p.name == "metrics.json" and p.is_file():
+            p = p.parent  # a run given as its metrics.json: that folder alone
+            if (p / ".hydra").is_dir() or (p / FAILURE_FILE).is_file():
+                folders.add(p)
+            continue
         if not p.is_dir():
             continue
-        folders.update(q.parent for q in p.rglob(".hydra") if q.is_dir())
+        folders.update(q.parent for q in p.rglob(".hydra") if q.is_dir() and _is_run_record(q))
         folders.update(q.parent for q in p.rglob(FAILURE_FILE))
-        if (p / ".hydra").is_dir() or (p / FAILURE_FILE).is_file():
+        if ((p / ".hydra").is_dir() and _is_run_record(p / ".hydra")) or (p / FAILURE_FILE).is_file():
             folders.add(p)
     out = []
     for folder in sorted(folders):
