@@ -463,3 +463,23 @@ def test_job_folders_of_other_commands_are_not_lost_runs_and_a_run_given_as_metr
     assert cli(["report", str(run / "metrics.json"), "--out", str(tmp_path / "one")]) == 0
     assert f"{run} (its last attempt failed" in (tmp_path / "one" / "table.md").read_text()
     assert "its last attempt failed" in capsys.readouterr().err
+
+
+def test_the_staging_folder_of_a_failed_overwrite_is_not_a_job_folder_of_its_own(tmp_path):
+    """An overwrite that failed leaves its partial files in <folder>/.livepose-staging (with a copy of
+    .hydra); the folder is named once (its last attempt failed), not its staging folder too."""
+    import os
+    import time
+
+    run = _write_run(tmp_path / "sweep" / "r1", "deintegrate")
+    for hydra in (run / ".hydra", run / ".livepose-staging" / ".hydra"):
+        hydra.mkdir(parents=True)
+        (hydra / "hydra.yaml").write_text("hydra:\n  job:\n    config_name: run\n")
+    (run / ".livepose-staging" / "events.jsonl").write_text("")
+    log = run / "livepose-error.log"
+    log.write_text("2026-12-23 11:00:00 OutputError: disk full\n")
+    later = time.time() + 5
+    os.utime(log, (later, later))
+    assert cli(["report", str(tmp_path / "sweep")]) == 0
+    md = (tmp_path / "sweep" / "table.md").read_text()
+    assert "Job folders without a result, not in the table (1):" in md and ".livepose-staging" not in md

@@ -229,6 +229,11 @@ def last_attempt_failed(error_log: Path) -> bool:
     return not (len(parts) == 3 and parts[2].startswith(RESOLVED))
 
 
+def _hidden_below(folder: Path, root: Path) -> bool:
+    """Whether a folder below ``root`` is, or lies in, a hidden one (``.livepose-staging``, ``.submitit``)."""
+    return any(part.startswith(".") for part in folder.relative_to(root).parts)
+
+
 _CONFIG_NAME = re.compile(r"^\s*config_name:\s*['\"]?([\w.-]+)", re.MULTILINE)
 
 
@@ -264,8 +269,10 @@ def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]
             continue
         if not p.is_dir():
             continue
-        folders.update(q.parent for q in p.rglob(".hydra") if q.is_dir() and _is_run_record(q))
-        folders.update(q.parent for q in p.rglob(FAILURE_FILE))
+        # a .hydra under a hidden folder is no job's: an overwrite's staging copy, a launcher's files
+        folders.update(q.parent for q in p.rglob(".hydra")
+                       if q.is_dir() and not _hidden_below(q.parent, p) and _is_run_record(q))
+        folders.update(q.parent for q in p.rglob(FAILURE_FILE) if not _hidden_below(q.parent, p))
         if ((p / ".hydra").is_dir() and _is_run_record(p / ".hydra")) or (p / FAILURE_FILE).is_file():
             folders.add(p)
     out = []
