@@ -401,12 +401,13 @@ def test_the_report_names_job_folders_that_hold_no_result(tmp_path, capsys):
     os.utime(log, (later, later))
     assert cli(["report", str(sweep)]) == 0
     md = (sweep / "table.md").read_text()
-    assert "Job folders without a result, not in the table (3):" in md
+    assert "Job folders whose last attempt left no result (3):" in md
+    assert "not in the table" not in md  # the 'again' folder's older result is in the table
     assert f"{sweep / 'failed'} (failed: 2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value)" in md
     assert f"{sweep / 'killed'} (no metrics.json (killed, still running, or never started))" in md
     assert f"{sweep / 'again'} (its last attempt failed (the older result is used): 2026-12-23 11:00:00 OutputError: disk full)" in md
     assert f"{sweep / 'ok'} (" not in md
-    assert "Job folders without a result" in capsys.readouterr().err
+    assert "Job folders whose last attempt left no result" in capsys.readouterr().err
     # nothing finished at all: the error names the failed folders too
     only = tmp_path / "only"
     (only / "failed" / ".hydra").mkdir(parents=True)
@@ -453,7 +454,7 @@ def test_job_folders_of_other_commands_are_not_lost_runs_and_a_run_given_as_metr
     (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: run\n    config_name: run\n")
     assert cli(["report", str(outputs)]) == 0
     md = (outputs / "table.md").read_text()
-    assert "Job folders without a result, not in the table (1):" in md and str(outputs / "runs" / "killed") in md
+    assert "Job folders whose last attempt left no result (1):" in md and str(outputs / "runs" / "killed") in md
     assert str(outputs / "train") not in md
     log = run / "livepose-error.log"
     log.write_text("2026-12-23 11:00:00 ConfigError: holds the finished result of other settings\n")
@@ -482,4 +483,4 @@ def test_the_staging_folder_of_a_failed_overwrite_is_not_a_job_folder_of_its_own
     os.utime(log, (later, later))
     assert cli(["report", str(tmp_path / "sweep")]) == 0
     md = (tmp_path / "sweep" / "table.md").read_text()
-    assert "Job folders without a result, not in the table (1):" in md and ".livepose-staging" not in md
+    assert "Job folders whose last attempt left no result (1):" in md and ".livepose-staging" not in md

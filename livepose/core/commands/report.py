@@ -204,7 +204,8 @@ def missing_note(missing: Sequence[tuple[Path, str]], limit: int = 20) -> str:
         return ""
     items = [f"{folder} ({why})" for folder, why in missing[:limit]]
     more = f"; ... and {len(missing) - limit} more" if len(missing) > limit else ""
-    return f"Job folders without a result, not in the table ({len(missing)}): " + "; ".join(items) + more + "."
+    # not "not in the table": a folder whose later attempt failed still has its older result there
+    return f"Job folders whose last attempt left no result ({len(missing)}): " + "; ".join(items) + more + "."
 
 
 def table_note(rows: Sequence[dict], n_runs: int, runs: Sequence[dict] = (), missing: Sequence[tuple[Path, str]] = (),
