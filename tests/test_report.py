@@ -484,3 +484,16 @@ def test_the_staging_folder_of_a_failed_overwrite_is_not_a_job_folder_of_its_own
     assert cli(["report", str(tmp_path / "sweep")]) == 0
     md = (tmp_path / "sweep" / "table.md").read_text()
     assert "Job folders whose last attempt left no result (1):" in md and ".livepose-staging" not in md
+
+
+def test_a_job_folder_reached_twice_is_named_once(tmp_path):
+    """The runs are read once when two arguments reach the same folder (the sweep and one of its
+    jobs, or a symlink to the sweep); so is the list of job folders without a result."""
+    sweep = tmp_path / "sweep"
+    _write_run(sweep / "ok", "deintegrate")
+    (sweep / "failed" / ".hydra").mkdir(parents=True)
+    (sweep / "failed" / "livepose-error.log").write_text("x ConfigError: bad\n")
+    (tmp_path / "link").symlink_to(sweep, target_is_directory=True)
+    assert cli(["report", str(sweep), str(tmp_path / "link"), str(sweep / "failed"), "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "table.md").read_text()
+    assert "Job folders whose last attempt left no result (1):" in md and md.count("(failed: x ConfigError: bad)") == 1

@@ -276,7 +276,12 @@ def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]
         if ((p / ".hydra").is_dir() and _is_run_record(p / ".hydra")) or (p / FAILURE_FILE).is_file():
             folders.add(p)
     out = []
+    seen: set[Path] = set()  # a folder reached twice (a symlink, a job below a sweep also given) is named once
     for folder in sorted(folders):
+        real = folder.resolve()
+        if real in seen:
+            continue
+        seen.add(real)
         metrics, error = folder / "metrics.json", folder / FAILURE_FILE
         if not metrics.is_file():
             why = f"failed: {_last_line(error)}" if error.is_file() else "no metrics.json (killed, still running, or never started)"
