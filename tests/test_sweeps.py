@@ -206,3 +206,30 @@ def test_a_refused_attempt_then_a_skip_of_the_finished_run_is_not_reported_as_fa
     assert folders_without_result([run]) == []
     sweep = ["run", "-m", f"hydra.sweep.dir={tmp_path}", "hydra.sweep.subdir=r", "strategy=deintegrate", *TINY]
     assert cli.main(sweep) == 0
+
+
+def test_sweep_failures_counts_a_failure_of_this_sweep_even_when_a_later_line_resolved_it(tmp_path):
+    """Two jobs of one sweep in one folder (a subdir that does not name what the sweep varies): one
+    fails, the other then skips the finished run and closes the log with a 'resolved:' line; the
+    failure of this sweep is still counted. Lines from earlier submissions are not."""
+    from omegaconf import OmegaConf
+
+    from livepose.core.commands.run import SweepFailures
+
+    job = tmp_path / "sweep" / "0"
+    job.mkdir(parents=True)
+    log = job / "livepose-error.log"
+    log.write_text("2026-12-23 10:00:00 ConfigError: old\n2026-12-23 10:01:00 resolved: this attempt ended well\n")
+    cfg = OmegaConf.create({"hydra": {"sweep": {"dir": str(tmp_path / "sweep")}}})
+    cb = SweepFailures()
+    cb.on_multirun_start(cfg)
+    with log.open("a") as fh:
+        fh.write("2026-12-23 11:00:00 ConfigError: holds the finished result of other settings\n"
+                 "2026-12-23 11:00:05 resolved: this attempt ended with the result in metrics.json\n")
+    cb.on_multirun_end(cfg)
+    assert SweepFailures.failed == [str(job)]
+    cb.on_multirun_start(cfg)
+    with log.open("a") as fh:
+        fh.write("2026-12-23 12:00:00 resolved: this attempt ended with the result in metrics.json\n")
+    cb.on_multirun_end(cfg)
+    assert SweepFailures.failed == []

@@ -103,8 +103,8 @@ class SweepFailures:
     reaches the submitting command, whose exit status said "all went well" while runs
     were missing. The jobs leave :data:`FAILURE_FILE` in their folder (any launcher, any
     machine sharing the folder); after the sweep this scans ``hydra.sweep.dir`` for those
-    written or appended to since the sweep started, and ``livepose run`` exits with status 1
-    naming them.
+    appended to since the sweep started with a failure among the new lines (not only a
+    :data:`RESOLVED` line), and ``livepose run`` exits with status 1 naming them.
     """
 
     #: job folders that failed in the sweeps of this process (read by :func:`main`)
@@ -123,9 +123,29 @@ class SweepFailures:
             return {}
         out = {}
         for p in sweep_dir.rglob(FAILURE_FILE):
-            st = p.stat()
+            try:
+                st = p.stat()
+            except OSError:  # gone since the listing
+                continue
             out[p] = (st.st_size, st.st_mtime_ns)
         return out
+
+    @staticmethod
+    def _failed_since(path: Any, before: Optional[tuple]) -> bool:
+        """Whether a line written to the error log ``path`` since ``before`` (its (size, mtime ns)
+        at the sweep's start, None if it was not there) is a failure, not a :data:`RESOLVED` line
+        (another job of the sweep in the same folder may have ended well after it)."""
+        try:
+            data = path.read_bytes()
+        except OSError:
+            return True  # changed during the sweep and unreadable: named rather than lost
+        if before is not None and len(data) >= before[0]:
+            data = data[before[0]:]  # appended since (the log is only ever appended to)
+        for line in data.decode(errors="replace").splitlines():
+            parts = line.strip().split(" ", 2)
+            if line.strip() and not (len(parts) == 3 and parts[2].startswith(RESOLVED)):
+                return True
+        return False
 
     def on_multirun_start(self, config: Any, **_: Any) -> None:
         self._before = self._logs(config)  # failures of earlier submissions are not this sweep's
@@ -136,7 +156,7 @@ class SweepFailures:
             return
         now = self._logs(config)
         SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items()
-                                      if self._before.get(p) != stamp and last_attempt_failed(p))
+                                      if self._before.get(p) != stamp and self._failed_since(p, self._before.get(p)))
 
     # the job-side hooks hydra calls too (nothing to do there)
     def on_run_start(self, config: Any, **_: Any) -> None: ...
