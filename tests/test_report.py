@@ -497,3 +497,18 @@ def test_a_job_folder_reached_twice_is_named_once(tmp_path):
     assert cli(["report", str(sweep), str(tmp_path / "link"), str(sweep / "failed"), "--out", str(tmp_path / "out")]) == 0
     md = (tmp_path / "out" / "table.md").read_text()
     assert "Job folders whose last attempt left no result (1):" in md and md.count("(failed: x ConfigError: bad)") == 1
+
+
+def test_a_failed_folder_is_named_with_the_headline_of_its_last_error_not_its_last_line(tmp_path):
+    """A multi-line error (a weights file that does not match: one line per problem) is logged as
+    is; the report names the folder with that error's first line, not its last problem."""
+    job = tmp_path / "sweep" / "job"
+    (job / ".hydra").mkdir(parents=True)
+    (job / "livepose-error.log").write_text(
+        "2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value\n"
+        "2026-12-23 11:00:00 DataFormatError: w.pt does not match Net (2 problems):\n  conv.weight: shape\n  fc.bias: missing\n")
+    assert cli(["report", str(tmp_path / "sweep")]) == 1  # no run at all: the error names the folder
+    from livepose.core.evaluation.rundir import folders_without_result
+
+    ((_, why),) = folders_without_result([tmp_path / "sweep"])
+    assert why == "failed: 2026-12-23 11:00:00 DataFormatError: w.pt does not match Net (2 problems):"

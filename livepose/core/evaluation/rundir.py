@@ -215,12 +215,19 @@ def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
     return [RunDir.read(p) for p in paths]
 
 
+#: how each entry of :data:`FAILURE_FILE` starts (an error's message may go on over more lines)
+_ENTRY_START = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d ")
+
+
 def _last_line(path: Path) -> str:
+    """The first line of the last entry of an error log (its time, error type and headline;
+    the last line when no line looks like an entry's start)."""
     try:
         lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError as exc:
         return f"(unreadable: {exc})"
-    return lines[-1][:300] if lines else "(empty)"
+    starts = [ln for ln in lines if _ENTRY_START.match(ln)]
+    return (starts or lines)[-1][:300] if lines else "(empty)"
 
 
 def last_attempt_failed(error_log: Path) -> bool:
