@@ -401,12 +401,13 @@ def test_the_report_names_job_folders_that_hold_no_result(tmp_path, capsys):
     os.utime(log, (later, later))
     assert cli(["report", str(sweep)]) == 0
     md = (sweep / "table.md").read_text()
-    assert "Job folders without a result, not in the table (3):" in md
+    assert "Job folders whose last attempt left no result (3):" in md
+    assert "not in the table" not in md  # the 'again' folder's older result is in the table
     assert f"{sweep / 'failed'} (failed: 2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value)" in md
     assert f"{sweep / 'killed'} (no metrics.json (killed, still running, or never started))" in md
     assert f"{sweep / 'again'} (its last attempt failed (the older result is used): 2026-12-23 11:00:00 OutputError: disk full)" in md
     assert f"{sweep / 'ok'} (" not in md
-    assert "Job folders without a result" in capsys.readouterr().err
+    assert "Job folders whose last attempt left no result" in capsys.readouterr().err
     # nothing finished at all: the error names the failed folders too
     only = tmp_path / "only"
     (only / "failed" / ".hydra").mkdir(parents=True)
@@ -414,3 +415,100 @@ def test_the_report_names_job_folders_that_hold_no_result(tmp_path, capsys):
     assert cli(["report", str(only)]) == 1
     err = capsys.readouterr().err
     assert "no metrics.json" in err and f"{only / 'failed'} (failed: x ConfigError: bad)" in err
+
+
+def test_a_reference_row_over_fewer_scenes_leaves_table_1_ranked_and_says_so_only_in_table_2(tmp_path):
+    """Table 1 never ranks its reference rows (from scratch), so one that lacks a scene must not
+    make the caption claim the method's rows are not ranked while the online rows are bold;
+    Table 2 ranks every row, so there the caption and the missing marks agree."""
+    for scene in ("s1", "s2"):
+        for s in ("no_updates", "reintegrate", "deintegrate", "from_scratch"):
+            if (scene, s) != ("s2", "from_scratch"):
+                _write_run(tmp_path / "runs" / scene / s, s, scene=scene)
+    assert cli(["report", str(tmp_path / "runs")]) == 0
+    md = (tmp_path / "runs" / "table.md").read_text()
+    assert "**0.596**" in md.split("\n\n")[0]  # the online rows average the same scenes: ranked
+    assert "Not ranked" not in md
+    assert cli(["report", "--table", "2", str(tmp_path / "runs"), "--out", str(tmp_path / "t2")]) == 0
+    md2 = (tmp_path / "t2" / "table.md").read_text()
+    assert "**" not in md2.split("\n\n")[0].replace("**rgbd**", "")
+    assert "Not ranked: rgbd: its rows average different scenes" in md2 and "From scratch 1 (lacks dvmvs:s2)" in md2
+
+
+def test_job_folders_of_other_commands_are_not_lost_runs_and_a_run_given_as_metrics_json_is_checked(tmp_path, capsys):
+    """`livepose report outputs` reads outputs/runs and outputs/train alike: a `livepose train`
+    folder (Hydra's .hydra says config_name: train) holds no metrics.json by design and is not a
+    lost run; a run folder given as its metrics.json is checked like the folder (its last attempt failed)."""
+    import os
+    import time
+
+    outputs = tmp_path / "outputs"
+    run = _write_run(outputs / "runs" / "r1", "deintegrate")
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "hydra.yaml").write_text("hydra:\n  job:\n    name: run\n    config_name: run\n")
+    train = outputs / "train" / "t1" / ".hydra"
+    train.mkdir(parents=True)
+    (train / "hydra.yaml").write_text("hydra:\n  job:\n    name: train\n    config_name: train\n")
+    killed = outputs / "runs" / "killed" / ".hydra"
+    killed.mkdir(parents=True)
+    (killed / "hydra.yaml").write_text("hydra:\n  job:\n    name: run\n    config_name: run\n")
+    assert cli(["report", str(outputs)]) == 0
+    md = (outputs / "table.md").read_text()
+    assert "Job folders whose last attempt left no result (1):" in md and str(outputs / "runs" / "killed") in md
+    assert str(outputs / "train") not in md
+    log = run / "livepose-error.log"
+    log.write_text("2026-12-23 11:00:00 ConfigError: holds the finished result of other settings\n")
+    later = time.time() + 5
+    os.utime(log, (later, later))
+    capsys.readouterr()
+    assert cli(["report", str(run / "metrics.json"), "--out", str(tmp_path / "one")]) == 0
+    assert f"{run} (its last attempt failed" in (tmp_path / "one" / "table.md").read_text()
+    assert "its last attempt failed" in capsys.readouterr().err
+
+
+def test_the_staging_folder_of_a_failed_overwrite_is_not_a_job_folder_of_its_own(tmp_path):
+    """An overwrite that failed leaves its partial files in <folder>/.livepose-staging (with a copy of
+    .hydra); the folder is named once (its last attempt failed), not its staging folder too."""
+    import os
+    import time
+
+    run = _write_run(tmp_path / "sweep" / "r1", "deintegrate")
+    for hydra in (run / ".hydra", run / ".livepose-staging" / ".hydra"):
+        hydra.mkdir(parents=True)
+        (hydra / "hydra.yaml").write_text("hydra:\n  job:\n    config_name: run\n")
+    (run / ".livepose-staging" / "events.jsonl").write_text("")
+    log = run / "livepose-error.log"
+    log.write_text("2026-12-23 11:00:00 OutputError: disk full\n")
+    later = time.time() + 5
+    os.utime(log, (later, later))
+    assert cli(["report", str(tmp_path / "sweep")]) == 0
+    md = (tmp_path / "sweep" / "table.md").read_text()
+    assert "Job folders whose last attempt left no result (1):" in md and ".livepose-staging" not in md
+
+
+def test_a_job_folder_reached_twice_is_named_once(tmp_path):
+    """The runs are read once when two arguments reach the same folder (the sweep and one of its
+    jobs, or a symlink to the sweep); so is the list of job folders without a result."""
+    sweep = tmp_path / "sweep"
+    _write_run(sweep / "ok", "deintegrate")
+    (sweep / "failed" / ".hydra").mkdir(parents=True)
+    (sweep / "failed" / "livepose-error.log").write_text("x ConfigError: bad\n")
+    (tmp_path / "link").symlink_to(sweep, target_is_directory=True)
+    assert cli(["report", str(sweep), str(tmp_path / "link"), str(sweep / "failed"), "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "table.md").read_text()
+    assert "Job folders whose last attempt left no result (1):" in md and md.count("(failed: x ConfigError: bad)") == 1
+
+
+def test_a_failed_folder_is_named_with_the_headline_of_its_last_error_not_its_last_line(tmp_path):
+    """A multi-line error (a weights file that does not match: one line per problem) is logged as
+    is; the report names the folder with that error's first line, not its last problem."""
+    job = tmp_path / "sweep" / "job"
+    (job / ".hydra").mkdir(parents=True)
+    (job / "livepose-error.log").write_text(
+        "2026-12-23 10:00:00 ConfigError: eval.max_depth: expected a positive value\n"
+        "2026-12-23 11:00:00 DataFormatError: w.pt does not match Net (2 problems):\n  conv.weight: shape\n  fc.bias: missing\n")
+    assert cli(["report", str(tmp_path / "sweep")]) == 1  # no run at all: the error names the folder
+    from livepose.core.evaluation.rundir import folders_without_result
+
+    ((_, why),) = folders_without_result([tmp_path / "sweep"])
+    assert why == "failed: 2026-12-23 11:00:00 DataFormatError: w.pt does not match Net (2 problems):"

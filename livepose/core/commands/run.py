@@ -12,7 +12,7 @@ from typing import Any, Optional, Sequence
 
 import livepose.core.config  # noqa: F401  (registers the ${livepose_scene:...} resolver, in launcher workers too)
 from livepose.core.errors import LiveposeError, OutputError
-from livepose.core.evaluation.rundir import FAILURE_FILE  # the error log a failed job leaves in its folder
+from livepose.core.evaluation.rundir import FAILURE_FILE, RESOLVED, last_attempt_failed  # the error log a failed job leaves
 
 log = logging.getLogger("livepose.run")
 
@@ -56,6 +56,7 @@ def run_task(cfg: Any, errors: list) -> Any:
     except Exception as exc:  # a bug (a plugin's, or ours): recorded for the sweep's check, then raised as is
         _record_failure(out_dir, exc)
         raise
+    _record_resolved(out_dir)
     from livepose.core.evaluation import format_table
 
     skipped = " (skipped: it already holds the finished result of this config fingerprint)" if metrics.get("skipped") else ""
@@ -77,6 +78,24 @@ def _record_failure(out_dir: str, exc: Exception) -> None:
         pass  # the folder itself is what failed: the log line above is the record
 
 
+def _record_resolved(out_dir: str) -> None:
+    """After an attempt that ended well (a finished run, or a skip of the finished one), close the
+    folder's error log with a :data:`RESOLVED` line: its failures are then history, for
+    ``livepose report`` and :class:`SweepFailures` (a skip rewrites nothing, so the log may be
+    newer than metrics.json)."""
+    import time
+    from pathlib import Path
+
+    path = Path(out_dir) / FAILURE_FILE
+    try:
+        if not path.is_file() or not last_attempt_failed(path):
+            return
+        with path.open("a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {RESOLVED} this attempt ended with the result in metrics.json\n")
+    except OSError:
+        pass  # the log stays as it was: report names the folder, the result is still in the table
+
+
 class SweepFailures:
     """Hydra callback (configs/run.yaml ``hydra.callbacks``): after a sweep, the job folders that failed.
 
@@ -84,8 +103,8 @@ class SweepFailures:
     reaches the submitting command, whose exit status said "all went well" while runs
     were missing. The jobs leave :data:`FAILURE_FILE` in their folder (any launcher, any
     machine sharing the folder); after the sweep this scans ``hydra.sweep.dir`` for those
-    written or appended to since the sweep started, and ``livepose run`` exits with status 1
-    naming them.
+    appended to since the sweep started with a failure among the new lines (not only a
+    :data:`RESOLVED` line), and ``livepose run`` exits with status 1 naming them.
     """
 
     #: job folders that failed in the sweeps of this process (read by :func:`main`)
@@ -104,9 +123,29 @@ class SweepFailures:
             return {}
         out = {}
         for p in sweep_dir.rglob(FAILURE_FILE):
-            st = p.stat()
+            try:
+                st = p.stat()
+            except OSError:  # gone since the listing
+                continue
             out[p] = (st.st_size, st.st_mtime_ns)
         return out
+
+    @staticmethod
+    def _failed_since(path: Any, before: Optional[tuple]) -> bool:
+        """Whether a line written to the error log ``path`` since ``before`` (its (size, mtime ns)
+        at the sweep's start, None if it was not there) is a failure, not a :data:`RESOLVED` line
+        (another job of the sweep in the same folder may have ended well after it)."""
+        try:
+            data = path.read_bytes()
+        except OSError:
+            return True  # changed during the sweep and unreadable: named rather than lost
+        if before is not None and len(data) >= before[0]:
+            data = data[before[0]:]  # appended since (the log is only ever appended to)
+        for line in data.decode(errors="replace").splitlines():
+            parts = line.strip().split(" ", 2)
+            if line.strip() and not (len(parts) == 3 and parts[2].startswith(RESOLVED)):
+                return True
+        return False
 
     def on_multirun_start(self, config: Any, **_: Any) -> None:
         self._before = self._logs(config)  # failures of earlier submissions are not this sweep's
@@ -116,7 +155,8 @@ class SweepFailures:
         if self._before is None:
             return
         now = self._logs(config)
-        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items() if self._before.get(p) != stamp)
+        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items()
+                                      if self._before.get(p) != stamp and self._failed_since(p, self._before.get(p)))
 
     # the job-side hooks hydra calls too (nothing to do there)
     def on_run_start(self, config: Any, **_: Any) -> None: ...

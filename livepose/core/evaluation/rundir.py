@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,10 +16,14 @@ from typing import Any, Optional, Sequence
 
 from livepose.core.errors import DataFormatError
 
-__all__ = ["RunDir", "find_runs", "folders_without_result", "FAILURE_FILE", "read_metrics", "read_checkpoints", "read_events"]
+__all__ = ["RunDir", "find_runs", "folders_without_result", "last_attempt_failed", "FAILURE_FILE", "RESOLVED", "read_metrics", "read_checkpoints", "read_events"]
 
 #: written into a job's folder when ``livepose run`` fails there (a .log file: the folder stays re-runnable)
 FAILURE_FILE = "livepose-error.log"
+
+#: how a line of :data:`FAILURE_FILE` that a later attempt which ended well appended starts (after
+#: its time stamp): the failures above it are history, the folder's result is current
+RESOLVED = "resolved:"
 
 REQUIRED_METRICS_KEYS = ("method", "strategy")
 #: checkpoints.csv columns that hold text, not numbers (unscored: why a checkpoint was not scored)
@@ -210,12 +215,44 @@ def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
     return [RunDir.read(p) for p in paths]
 
 
+#: how each entry of :data:`FAILURE_FILE` starts (an error's message may go on over more lines)
+_ENTRY_START = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d ")
+
+
 def _last_line(path: Path) -> str:
+    """The first line of the last entry of an error log (its time, error type and headline;
+    the last line when no line looks like an entry's start)."""
     try:
         lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError as exc:
         return f"(unreadable: {exc})"
-    return lines[-1][:300] if lines else "(empty)"
+    starts = [ln for ln in lines if _ENTRY_START.match(ln)]
+    return (starts or lines)[-1][:300] if lines else "(empty)"
+
+
+def last_attempt_failed(error_log: Path) -> bool:
+    """Whether a job's :data:`FAILURE_FILE` ends with a failure (not with a later attempt's :data:`RESOLVED` line)."""
+    parts = _last_line(error_log).split(" ", 2)
+    return not (len(parts) == 3 and parts[2].startswith(RESOLVED))
+
+
+def _hidden_below(folder: Path, root: Path) -> bool:
+    """Whether a folder below ``root`` is, or lies in, a hidden one (``.livepose-staging``, ``.submitit``)."""
+    return any(part.startswith(".") for part in folder.relative_to(root).parts)
+
+
+_CONFIG_NAME = re.compile(r"^\s*config_name:\s*['\"]?([\w.-]+)", re.MULTILINE)
+
+
+def _is_run_record(hydra_dir: Path) -> bool:
+    """Whether a ``.hydra`` folder records a ``livepose run`` job (its hydra.yaml's config_name is
+    ``run``), not another command's (``livepose train`` writes no metrics.json by design);
+    True when that cannot be read (a folder is named rather than lost)."""
+    try:
+        found = _CONFIG_NAME.search((hydra_dir / "hydra.yaml").read_text(errors="replace"))
+    except OSError:
+        return True
+    return found is None or found.group(1) == "run"
 
 
 def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]:
@@ -223,25 +260,39 @@ def folders_without_result(dirs: Sequence[str | Path]) -> list[tuple[Path, str]]
 
     Why: a table averages the runs it finds; a job that failed, was killed or is still
     running has no metrics.json and would be missing without a word. A job folder is one
-    with Hydra's ``.hydra`` record or a :data:`FAILURE_FILE`; it counts when it has no
-    metrics.json, or when its error log is newer than its metrics.json (a later attempt
-    failed; the older result is still in the table).
+    with Hydra's ``.hydra`` record of a ``livepose run`` job or a :data:`FAILURE_FILE` (a run
+    given as its metrics.json: that folder alone); it counts when it has no
+    metrics.json, or when its error log is newer than its metrics.json and does not end with
+    a :data:`RESOLVED` line (a later attempt failed; the older result is still in the table;
+    a skip of the finished run afterwards appends that line).
     """
     folders: set[Path] = set()
     for d in dirs:
         p = Path(d)
+        if p.name == "metrics.json" and p.is_file():
+            p = p.parent  # a run given as its metrics.json: that folder alone
+            if (p / ".hydra").is_dir() or (p / FAILURE_FILE).is_file():
+                folders.add(p)
+            continue
         if not p.is_dir():
             continue
-        folders.update(q.parent for q in p.rglob(".hydra") if q.is_dir())
-        folders.update(q.parent for q in p.rglob(FAILURE_FILE))
-        if (p / ".hydra").is_dir() or (p / FAILURE_FILE).is_file():
+        # a .hydra under a hidden folder is no job's: an overwrite's staging copy, a launcher's files
+        folders.update(q.parent for q in p.rglob(".hydra")
+                       if q.is_dir() and not _hidden_below(q.parent, p) and _is_run_record(q))
+        folders.update(q.parent for q in p.rglob(FAILURE_FILE) if not _hidden_below(q.parent, p))
+        if ((p / ".hydra").is_dir() and _is_run_record(p / ".hydra")) or (p / FAILURE_FILE).is_file():
             folders.add(p)
     out = []
+    seen: set[Path] = set()  # a folder reached twice (a symlink, a job below a sweep also given) is named once
     for folder in sorted(folders):
+        real = folder.resolve()
+        if real in seen:
+            continue
+        seen.add(real)
         metrics, error = folder / "metrics.json", folder / FAILURE_FILE
         if not metrics.is_file():
             why = f"failed: {_last_line(error)}" if error.is_file() else "no metrics.json (killed, still running, or never started)"
-        elif error.is_file() and error.stat().st_mtime_ns > metrics.stat().st_mtime_ns:
+        elif error.is_file() and error.stat().st_mtime_ns > metrics.stat().st_mtime_ns and last_attempt_failed(error):
             why = f"its last attempt failed (the older result is used): {_last_line(error)}"
         else:
             continue
