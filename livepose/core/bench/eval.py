@@ -11,8 +11,8 @@ simulated stream, strategy deintegrate), one after the other:
    predicted mesh extracted at each checkpoint for the evaluation.
 
 CPU seconds of the process are reported next to wall seconds: on a shared machine they
-are the steadier figure. A short warm-up run comes first (numba kernels, Open3D's first ray cast). Prints a
-table, then one JSON line. Extra arguments are ``livepose run`` overrides
+are the steadier figure. A short warm-up run comes first (numba kernels, the renderer's
+first call). Prints a table, then one JSON line. Extra arguments are ``livepose run`` overrides
 (``eval.stride=8``, ``max_frames=100``, ``posestream=static`` ...); ``--out DIR`` keeps
 the two run directories (default: a temporary folder).
 """
@@ -78,7 +78,7 @@ def main(argv: list[str]) -> int:
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="livepose-bench-eval-"))
     base.mkdir(parents=True, exist_ok=True)
 
-    # warm-up (numba kernels, Open3D's first ray cast, imports): not part of the figures
+    # warm-up (numba kernels, the renderer's first call, imports): not part of the figures
     _one_run([*overrides, "max_frames=24", "eval.enabled=true"], base / "warmup")
     recon, recon_wall, recon_cpu = _one_run([*overrides, "eval.enabled=false"], base / "recon_only")
     full, full_wall, full_cpu = _one_run([*overrides, "eval.enabled=true"], base / "with_eval")
