@@ -512,3 +512,16 @@ def test_a_failed_folder_is_named_with_the_headline_of_its_last_error_not_its_la
 
     ((_, why),) = folders_without_result([tmp_path / "sweep"])
     assert why == "failed: 2026-12-23 11:00:00 DataFormatError: w.pt does not match Net (2 problems):"
+
+
+def test_a_result_left_in_an_interrupted_overwrites_staging_folder_is_not_a_second_run(tmp_path):
+    """An overwrite that died after writing its result into <run>/.livepose-staging must not add a
+    second copy of the run to the table (it would weigh that scene's strategy twice, or as another run)."""
+    run = _write_run(tmp_path / "sweep" / "a", "deintegrate")
+    staged = run / ".livepose-staging"
+    staged.mkdir()
+    (staged / "metrics.json").write_text((run / "metrics.json").read_text().replace('"fscore": 0.596', '"fscore": 0.1'))
+    _write_run(tmp_path / "sweep" / "b", "no_updates")
+    assert cli(["report", str(tmp_path / "sweep")]) == 0
+    md = (tmp_path / "sweep" / "table.md").read_text()
+    assert md.split("\n\n")[1].startswith("2 run(s)") and "0.100" not in md

@@ -233,3 +233,19 @@ def test_sweep_failures_counts_a_failure_of_this_sweep_even_when_a_later_line_re
         fh.write("2026-12-23 12:00:00 resolved: this attempt ended with the result in metrics.json\n")
     cb.on_multirun_end(cfg)
     assert SweepFailures.failed == []
+
+
+def test_a_job_whose_folder_cannot_hold_its_error_log_is_still_named_by_the_sweep(tmp_path, capfd):
+    """No lost runs: when the job's own folder cannot be written (here its error log's name is taken
+    by a folder), the failure goes to the sweep folder's log, and the sweep still exits 1 naming the job."""
+    from livepose.core.commands.run import SWEEP_FAILURE_FILE, SweepFailures
+
+    sweep = tmp_path / "sw"
+    (sweep / "-1.0" / "livepose-error.log").mkdir(parents=True)  # open(..., "a") on it raises IsADirectoryError
+    argv = ["run", "-m", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${eval.max_depth}", "strategy=deintegrate",
+            "eval.max_depth=3.0,-1.0", *TINY]
+    assert cli.main(argv) == 1
+    assert SweepFailures.failed == [str(sweep / "-1.0")]
+    record = (sweep / SWEEP_FAILURE_FILE).read_text()
+    assert record.startswith(f"{sweep / '-1.0'}\t") and "eval.max_depth" in record
+    assert SWEEP_FAILURE_FILE in capfd.readouterr().err

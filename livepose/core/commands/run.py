@@ -71,11 +71,39 @@ def _record_failure(out_dir: str, exc: Exception) -> None:
     from pathlib import Path
 
     log.error("%s", exc)
+    stamp = time.strftime('%Y-%m-%d %H:%M:%S')
     try:
         with (Path(out_dir) / FAILURE_FILE).open("a") as fh:
-            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {type(exc).__name__}: {exc}\n")
+            fh.write(f"{stamp} {type(exc).__name__}: {exc}\n")
+        return
     except OSError:
-        pass  # the folder itself is what failed: the log line above is the record
+        pass  # the folder itself is what failed: say so in the sweep's own log, if this is a sweep
+    sweep_dir = _sweep_dir()
+    if sweep_dir is None:
+        return  # a single run: the error reaches the command itself
+    try:
+        with (sweep_dir / SWEEP_FAILURE_FILE).open("a") as fh:
+            fh.write(f"{out_dir}\t{stamp} {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}\n")
+    except OSError:
+        pass  # nor the sweep's folder: the log line above is the only record
+
+
+#: in a sweep's folder: the failures of jobs whose own folder could not be written (job folder, tab, error)
+SWEEP_FAILURE_FILE = "livepose-sweep-errors.log"
+
+
+def _sweep_dir() -> Optional[Any]:
+    """The sweep's folder when this job runs in a multirun, else None."""
+    from pathlib import Path
+
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        return Path(str(hc.sweep.dir)) if hc.mode == RunMode.MULTIRUN else None
+    except Exception:  # noqa: BLE001 - no Hydra context: not a sweep
+        return None
 
 
 def _record_resolved(out_dir: str) -> None:
@@ -112,6 +140,7 @@ class SweepFailures:
 
     def __init__(self, **_: Any) -> None:
         self._before: Optional[dict] = None
+        self._sweep_log_before = 0
 
     @staticmethod
     def _logs(config: Any) -> dict:
@@ -147,16 +176,35 @@ class SweepFailures:
                 return True
         return False
 
+    @staticmethod
+    def _sweep_log_size(config: Any) -> int:
+        from pathlib import Path
+
+        try:
+            return (Path(str(config.hydra.sweep.dir)) / SWEEP_FAILURE_FILE).stat().st_size
+        except OSError:
+            return 0
+
     def on_multirun_start(self, config: Any, **_: Any) -> None:
         self._before = self._logs(config)  # failures of earlier submissions are not this sweep's
+        self._sweep_log_before = self._sweep_log_size(config)
         SweepFailures.failed = []
 
     def on_multirun_end(self, config: Any, **_: Any) -> None:
+        from pathlib import Path
+
         if self._before is None:
             return
         now = self._logs(config)
-        SweepFailures.failed = sorted(str(p.parent) for p, stamp in now.items()
-                                      if self._before.get(p) != stamp and self._failed_since(p, self._before.get(p)))
+        failed = {str(p.parent) for p, stamp in now.items()
+                  if self._before.get(p) != stamp and self._failed_since(p, self._before.get(p))}
+        # jobs whose own folder could not be written left their failure in the sweep's log
+        try:
+            data = (Path(str(config.hydra.sweep.dir)) / SWEEP_FAILURE_FILE).read_bytes()[self._sweep_log_before:]
+        except OSError:
+            data = b""
+        failed.update(line.split("\t", 1)[0] for line in data.decode(errors="replace").splitlines() if "\t" in line)
+        SweepFailures.failed = sorted(failed)
 
     # the job-side hooks hydra calls too (nothing to do there)
     def on_run_start(self, config: Any, **_: Any) -> None: ...
@@ -204,7 +252,8 @@ def main(argv: list[str]) -> int:
         shown = failed[:20]
         more = f"\n  ... and {len(failed) - len(shown)} more" if len(failed) > len(shown) else ""
         print(f"livepose run: {len(failed)} job(s) of this sweep failed (the others went on); each folder's "
-              f"{FAILURE_FILE} says why:\n  " + "\n  ".join(shown) + more, file=sys.stderr, flush=True)
+              f"{FAILURE_FILE} says why (or the sweep folder's {SWEEP_FAILURE_FILE}, for a folder that could not "
+              "be written):\n  " + "\n  ".join(shown) + more, file=sys.stderr, flush=True)
         return 1
     if errors:
         raise errors[0]

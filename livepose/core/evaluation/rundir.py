@@ -197,7 +197,11 @@ class RunDir:
 
 
 def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
-    """Every run under ``dirs`` (a run directory, or a multirun / any folder above runs)."""
+    """Every run under ``dirs`` (a run directory, or a multirun / any folder above runs).
+
+    Folders whose name starts with a dot are not searched (a run's ``.livepose-staging``
+    from an overwrite that did not finish holds a copy of a result, which would count twice).
+    """
     paths: list[Path] = []
     for d in dirs:
         p = Path(d)
@@ -208,7 +212,8 @@ def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
                 raise DataFormatError(f"{p}: expected a run directory or a metrics.json file")
             found = [p]
         else:
-            found = sorted(p.rglob("metrics.json"))
+            # not under hidden folders: an interrupted overwrite's .livepose-staging holds a second copy of a run
+            found = sorted(q for q in p.rglob("metrics.json") if not _hidden_below(q.parent, p))
         paths.extend(q for q in found if q.resolve() not in {x.resolve() for x in paths})
     if not paths:
         raise DataFormatError(f"no metrics.json under {', '.join(str(d) for d in dirs)} (run `livepose run` first)")
