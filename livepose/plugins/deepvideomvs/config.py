@@ -17,7 +17,11 @@ from typing import Any, Dict, List, Optional
 from livepose.core.errors import ConfigError
 from livepose.core.validation import setting
 
-__all__ = ["MEASUREMENT_POSES", "DeepVideoMVSConfig", "DeepVideoMVSTrainConfig", "check_image_size"]
+__all__ = ["NETWORK_KINDS", "MEASUREMENT_POSES", "DeepVideoMVSConfig", "DeepVideoMVSTrainConfig", "check_image_size"]
+
+#: DeepVideoMVS's two networks: the fusion network (ConvLSTM over keyframes) and the pair
+#: network (no state: a keyframe's depth from its measurement frames alone)
+NETWORK_KINDS = ("fusion", "pair")
 
 #: which pose a buffered keyframe serves with as a measurement frame: the one it entered the
 #: buffer with (the original; the same for every strategy) or the latest one the method
@@ -56,7 +60,8 @@ class DeepVideoMVSTrainConfig:
     detach_measurement_features: bool = setting(True, "no gradient through the measurement warp (about 2x cheaper backward)")
     cost_volume_loss: float = setting(0.0, "weight of the cross-entropy on the raw cost volume (our addition; "
                                            "0 = the original's loss)", ge=0)
-    init: Optional[str] = setting(None, "start from this livepose weights file (final.pt or an export)")
+    init: Optional[str] = setting(None, "start from this livepose weights file (final.pt or an export); a file of "
+                                        "the other network gives its shared modules only (all but the LSTM)")
 
     def __post_init__(self) -> None:
         check_image_size(self.image_size, "method.train.image_size")
@@ -69,14 +74,16 @@ class DeepVideoMVSTrainConfig:
 
 @dataclass
 class DeepVideoMVSConfig:
-    """DeepVideoMVS (FusionNet): learned multi-view depth per keyframe, fused into the TSDF; exact de-integration
-    (the stored depths are fused again at the stale poses with negative weight)."""
+    """DeepVideoMVS (FusionNet or PairNet): learned multi-view depth per keyframe, fused into the TSDF; exact
+    de-integration (the stored depths are fused again at the stale poses with negative weight)."""
 
-    weights: Optional[str] = setting(None, "livepose weights file (final.pt of `livepose train` or its export); "
-                                           "null = the shipped default")
-    weights_dir: Optional[str] = setting(None, "folder with the five official files 0_feature_extractor ... 4_decoder "
-                                               "(wins over weights)")
-    model: Dict[str, Any] = setting({}, "FusionNet widths for weights_dir; {} = the official architecture")
+    network: str = setting("fusion", "fusion | pair: the fusion network (ConvLSTM state over keyframes) or the pair "
+                                     "network (no state); also what `livepose train` trains")
+    weights: Optional[str] = setting(None, "livepose weights file (final.pt of `livepose train` or its export) of "
+                                           "method.network; null = the shipped one of that network")
+    weights_dir: Optional[str] = setting(None, "folder with the official files 0_feature_extractor ... 4_decoder "
+                                               "(pair: ... 3_decoder); wins over weights")
+    model: Dict[str, Any] = setting({}, "network widths for weights_dir; {} = the official architecture")
     image_size: Optional[List[int]] = setting(None, "[height, width] network input, multiples of 32; null = the "
                                                     "checkpoint's ([256, 320] official)")
     n_measurement_frames: int = setting(2, "measurement frames per keyframe (the sample predictions used 3)", ge=1)
@@ -106,6 +113,8 @@ class DeepVideoMVSConfig:
                                                                        "method=deepvideomvs`")
 
     def __post_init__(self) -> None:
+        if self.network not in NETWORK_KINDS:
+            raise ConfigError(f"method.network: expected {' | '.join(NETWORK_KINDS)}, got {self.network!r}")
         if self.measurement_poses not in MEASUREMENT_POSES:
             raise ConfigError(f"method.measurement_poses: expected {' | '.join(MEASUREMENT_POSES)}, "
                               f"got {self.measurement_poses!r}")

@@ -42,9 +42,9 @@ from livepose.core.tsdf import TSDFVolume
 from .config import DeepVideoMVSConfig, check_image_size
 from .geometry import consistent_views
 from .keyframes import KeyframeDecision
-from .model import FusionNet, FusionNetWidths
+from .model import FusionNet, FusionNetWidths, PairNet, build_network
 from .predictor import DepthPredictor, prepare_image
-from .weights import DEFAULT_WEIGHTS, load_checkpoint, load_official_weights
+from .weights import default_weights, load_checkpoint, load_official_weights
 
 __all__ = ["StoredDepth", "DepthStore", "DVMVSReconstruction", "DVMVSIntegrator", "DVMVSDeintegrator", "build", "load_network"]
 
@@ -271,20 +271,21 @@ class DVMVSDeintegrator(Deintegrator):
                                        color=stored.image if self.color else None)
 
 
-def load_network(cfg: DeepVideoMVSConfig) -> tuple[FusionNet, tuple[int, int], str]:
-    """The FusionNet the method config asks for, its input (h, w), and where its weights came from.
+def load_network(cfg: DeepVideoMVSConfig) -> tuple[FusionNet | PairNet, tuple[int, int], str]:
+    """The network (``method.network``) the method config asks for, its input (h, w), and where its weights came from.
 
-    ``weights_dir`` (five official files) wins over ``weights`` (a livepose weights file;
-    null = the shipped default).
+    ``weights_dir`` (the official files) wins over ``weights`` (a livepose weights file;
+    null = the shipped one of ``method.network``). Weights of the other network are an
+    error naming the field.
     """
     if cfg.weights_dir:
-        net = FusionNet(FusionNetWidths.from_mapping(cfg.model))
+        net = build_network(cfg.network, FusionNetWidths.from_mapping(cfg.model))
         load_official_weights(net, Path(cfg.weights_dir))
         size = cfg.image_size or (256, 320)
         source = f"official weights {cfg.weights_dir}"
     else:
-        path = Path(cfg.weights or DEFAULT_WEIGHTS)
-        net, meta = load_checkpoint(path)
+        path = Path(cfg.weights or default_weights(cfg.network))
+        net, meta = load_checkpoint(path, "method.weights", network=cfg.network)
         size = cfg.image_size or meta.get("image_size", (256, 320))
         source = str(path)
     return net.eval(), check_image_size(size, "method.image_size"), source
@@ -314,7 +315,7 @@ def build(cfg: DeepVideoMVSConfig) -> MethodParts:
         new_reconstruction=new_reconstruction,
         integrator=DVMVSIntegrator(color=cfg.color, weight=cfg.weight),
         deintegrator=DVMVSDeintegrator(color=cfg.color, weight=cfg.weight),
-        info={"integration": "linear (TSDF)", "weights": source, "image_size": list(size),
+        info={"integration": "linear (TSDF)", "network": net.network, "weights": source, "image_size": list(size),
               "widths": net.widths.as_dict(), "n_measurement_frames": cfg.n_measurement_frames,
               "recompute_depth_on_update": cfg.recompute_depth_on_update, "voxel_size": cfg.voxel_size,
               "max_depth": cfg.max_depth, "depth_filter_rel": cfg.depth_filter_rel,

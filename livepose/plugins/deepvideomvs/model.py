@@ -1,7 +1,7 @@
-"""FusionNet (DeepVideoMVS, Duzceker et al. CVPR 2021) with the original's module tree.
+"""DeepVideoMVS's two networks (Duzceker et al. CVPR 2021) with the original's module trees.
 
-Five modules, each matching one official weight file when the widths are the
-defaults (:class:`FusionNetWidths`):
+:class:`FusionNet` has five modules, each matching one official weight file when the
+widths are the defaults (:class:`FusionNetWidths`):
 
 =====  ==========================  ========================================
 file   attribute                   what it does
@@ -13,8 +13,15 @@ file   attribute                   what it does
 4      ``cost_volume_decoder``     multi-scale sigmoid inverse-depth heads
 =====  ==========================  ========================================
 
+:class:`PairNet` (the original's "pairnet") is the same network without the ConvLSTM: the
+decoder reads the encoder's bottleneck directly, so a keyframe's depth depends on its
+reference and measurement frames alone. Its four modules are the very classes above
+(files ``0_feature_extractor``, ``1_feature_pyramid``, ``2_encoder``, ``3_decoder``), so the
+shared modules of one network load into the other (``method.train.init``).
+
 Smaller widths (``mnasnet_alpha``, ``fpn_channels``, ``hyper_channels``, ``n_planes``)
-give the same graph with fewer channels, so a reduced model trains on a laptop CPU.
+give the same graph with fewer channels, so a reduced model trains on a laptop CPU; both
+networks take the same widths.
 """
 
 from __future__ import annotations
@@ -40,7 +47,12 @@ __all__ = [
     "LSTMFusion",
     "CostVolumeDecoder",
     "FusionNet",
+    "PairNet",
+    "NETWORKS",
+    "build_network",
     "MODULE_FILES",
+    "PAIR_MODULE_FILES",
+    "SHARED_MODULES",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
 ]
@@ -53,6 +65,17 @@ MODULE_FILES: dict[str, str] = {
     "3_lstm_fusion": "lstm_fusion",
     "4_decoder": "cost_volume_decoder",
 }
+
+#: the pair network's official weight files -> PairNet attribute (no LSTM; the decoder is file 3).
+PAIR_MODULE_FILES: dict[str, str] = {
+    "0_feature_extractor": "feature_extractor",
+    "1_feature_pyramid": "feature_shrinker",
+    "2_encoder": "cost_volume_encoder",
+    "3_decoder": "cost_volume_decoder",
+}
+
+#: the modules both networks have (same classes, same shapes at the same widths)
+SHARED_MODULES = ("feature_extractor", "feature_shrinker", "cost_volume_encoder", "cost_volume_decoder")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -310,17 +333,19 @@ class CostVolumeDecoder(nn.Module):
         return tuple(self.to_depth(s) for s in (s1, s2, s4, s8, s16))
 
 
-class FusionNet(nn.Module):
-    """The whole network plus the per-keyframe step of the online pipeline."""
+class _CostVolumeNet(nn.Module):
+    """What FusionNet and PairNet share: image normalisation, features, cost volume and encoder.
 
-    def __init__(self, widths: FusionNetWidths = FusionNetWidths()) -> None:
-        super().__init__()
-        self.widths = widths
-        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
-        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
-        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
-        self.lstm_fusion = LSTMFusion(16 * widths.hyper_channels)
-        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
+    Subclasses build their modules in ``__init__`` (the order fixes the seeded initialisation)
+    and say ``network`` (their kind, stored in the weights' meta), ``recurrent`` (whether
+    :meth:`step` takes and returns a state) and ``module_files`` (the official layout).
+    """
+
+    network: str = ""
+    recurrent: bool = False
+    module_files: dict[str, str] = {}
+
+    def _build_planes(self, widths: FusionNetWidths) -> None:
         self.register_buffer(
             "planes", torch.as_tensor(depth_planes(widths.n_planes, widths.min_depth, widths.max_depth), dtype=torch.float32), persistent=False
         )
@@ -338,6 +363,47 @@ class FusionNet(nn.Module):
     def features(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(B, 3, H, W) normalised -> FPN maps at 1/2, 1/4, 1/8, 1/16."""
         return self.feature_shrinker(*self.feature_extractor(image))
+
+    def encode(
+        self,
+        image: torch.Tensor,
+        pose: torch.Tensor,
+        intrinsics: torch.Tensor,
+        meas_half_features: Sequence[torch.Tensor],
+        meas_poses: Sequence[torch.Tensor],
+        ref_features: Optional[tuple[torch.Tensor, ...]] = None,
+        extras: Optional[dict[str, torch.Tensor]] = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """Cost volume of the reference against its measurement frames, then the encoder.
+
+        Args: as :meth:`FusionNet.step`. Returns (skip0, skip1, skip2, skip3, bottom) of
+        :class:`CostVolumeEncoder`.
+        """
+        feats = ref_features if ref_features is not None else self.features(image)
+        half_k = intrinsics.clone()
+        half_k[:, :2] = half_k[:, :2] / 2.0
+        cost = fused_cost_volume(feats[0], meas_half_features, pose, meas_poses, half_k, self.planes.tolist())
+        if extras is not None:
+            extras["cost_volume"] = cost
+        return self.cost_volume_encoder(*feats, cost)
+
+
+class FusionNet(_CostVolumeNet):
+    """The whole network plus the per-keyframe step of the online pipeline."""
+
+    network = "fusion"
+    recurrent = True
+    module_files = MODULE_FILES
+
+    def __init__(self, widths: FusionNetWidths = FusionNetWidths()) -> None:
+        super().__init__()
+        self.widths = widths
+        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
+        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
+        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
+        self.lstm_fusion = LSTMFusion(16 * widths.hyper_channels)
+        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
+        self._build_planes(widths)
 
     def step(
         self,
@@ -374,17 +440,13 @@ class FusionNet(nn.Module):
         Returns:
             (depths at 1, 1/2, 1/4, 1/8, 1/16 as (B, h, w) tensors), new LSTM state.
         """
-        b, _, h, w = image.shape
-        feats = ref_features if ref_features is not None else self.features(image)
-        half_k = intrinsics.clone()
-        half_k[:, :2] = half_k[:, :2] / 2.0
-        cost = fused_cost_volume(feats[0], meas_half_features, pose, meas_poses, half_k, self.planes.tolist())
-        if extras is not None:
-            extras["cost_volume"] = cost
-        skip0, skip1, skip2, skip3, bottom = self.cost_volume_encoder(*feats, cost)
+        skip0, skip1, skip2, skip3, bottom = self.encode(image, pose, intrinsics, meas_half_features, meas_poses,
+                                                         ref_features, extras)
         bottom_k = intrinsics.clone()
         bottom_k[:, :2] = bottom_k[:, :2] / 32.0
         if depth_estimate_bottom is None and previous_depth is not None and previous_pose is not None:
+            half_k = intrinsics.clone()
+            half_k[:, :2] = half_k[:, :2] / 2.0
             splat = splat_previous_depth(previous_depth, torch.linalg.inv(pose) @ previous_pose, intrinsics, half_k)
             depth_estimate_bottom = F.interpolate(splat, size=bottom.shape[-2:], mode="nearest")
         if depth_estimate_bottom is None:
@@ -394,3 +456,53 @@ class FusionNet(nn.Module):
         hidden, cell = self.lstm_fusion(bottom, state, previous_pose, pose, depth_estimate_bottom, bottom_k)
         depths = self.cost_volume_decoder(image, skip0, skip1, skip2, skip3, hidden)
         return depths, (hidden, cell)
+
+
+class PairNet(_CostVolumeNet):
+    """DeepVideoMVS's pair network: FusionNet without the ConvLSTM; no state between keyframes.
+
+    The decoder reads the encoder's bottleneck (16 h channels) where FusionNet's reads the
+    LSTM's hidden state of the same shape, so every module is FusionNet's class.
+    """
+
+    network = "pair"
+    recurrent = False
+    module_files = PAIR_MODULE_FILES
+
+    def __init__(self, widths: FusionNetWidths = FusionNetWidths()) -> None:
+        super().__init__()
+        self.widths = widths
+        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
+        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
+        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
+        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
+        self._build_planes(widths)
+
+    def step(
+        self,
+        image: torch.Tensor,
+        pose: torch.Tensor,
+        intrinsics: torch.Tensor,
+        meas_half_features: Sequence[torch.Tensor],
+        meas_poses: Sequence[torch.Tensor],
+        ref_features: Optional[tuple[torch.Tensor, ...]] = None,
+        extras: Optional[dict[str, torch.Tensor]] = None,
+    ) -> tuple[tuple[torch.Tensor, ...], None]:
+        """Predict the depth of one keyframe (batched) from its measurement frames alone.
+
+        Args: as :meth:`FusionNet.step` without the recurrent ones.
+        Returns: (depths at 1, 1/2, 1/4, 1/8, 1/16 as (B, h, w) tensors), None (no state).
+        """
+        skips = self.encode(image, pose, intrinsics, meas_half_features, meas_poses, ref_features, extras)
+        return self.cost_volume_decoder(image, *skips), None
+
+
+#: network kind (``method.network``) -> class
+NETWORKS: dict[str, type[_CostVolumeNet]] = {"fusion": FusionNet, "pair": PairNet}
+
+
+def build_network(kind: str, widths: FusionNetWidths = FusionNetWidths()) -> "FusionNet | PairNet":
+    """A fresh network of ``kind`` (``fusion`` | ``pair``) at ``widths``."""
+    if kind not in NETWORKS:
+        raise ValueError(f"unknown DeepVideoMVS network {kind!r}; expected {' | '.join(NETWORKS)}")
+    return NETWORKS[kind](widths)  # type: ignore[return-value]

@@ -1,9 +1,10 @@
-"""The online per-keyframe pipeline of FusionNet (the original's ``run-testing-online``).
+"""The online per-keyframe pipeline of FusionNet or PairNet (the original's ``run-testing-online``).
 
 For each offered frame: keyframe decision (buffer of 30); for a new keyframe, the best
-measurement frames from the buffer, the averaged cost volume, encoder, the ConvLSTM
-whose hidden state is warped by the previous prediction splatted into this view,
-and the decoder. Features of buffered keyframes are cached (they depend on the image
+measurement frames from the buffer, the averaged cost volume, encoder, (FusionNet only)
+the ConvLSTM whose hidden state is warped by the previous prediction splatted into this
+view, and the decoder. PairNet keeps no state: nothing is warped, kept or reset between
+keyframes, so a keyframe's depth depends on it and its measurement frames alone. Features of buffered keyframes are cached (they depend on the image
 only), so each keyframe's backbone runs once.
 
 The network's device (``method.device``) is where every tensor of this module lives:
@@ -27,7 +28,7 @@ from livepose.core.datasets.io import resize_rgb
 
 from .baseline import plane_sweep_depth
 from .keyframes import KeyframeBuffer, KeyframeDecision
-from .model import FusionNet
+from .model import FusionNet, PairNet
 
 __all__ = ["BufferedKeyframe", "Prediction", "DepthPredictor", "prepare_image"]
 
@@ -73,7 +74,7 @@ def _numpy(x: torch.Tensor) -> np.ndarray:
 
 
 class DepthPredictor:
-    """FusionNet over a stream of (image, K, pose) frames, with its recurrent state.
+    """FusionNet (with its recurrent state) or PairNet (without) over a stream of (image, K, pose) frames.
 
     Args:
         net: the network (put in eval mode here); its device is the predictor's.
@@ -83,7 +84,7 @@ class DepthPredictor:
         with_baseline: also compute the plane-sweep baseline depth (for evaluation).
     """
 
-    def __init__(self, net: FusionNet, image_size: tuple[int, int], n_measurement_frames: int = 2,
+    def __init__(self, net: FusionNet | PairNet, image_size: tuple[int, int], n_measurement_frames: int = 2,
                  buffer: Optional[dict[str, Any]] = None, with_baseline: bool = False) -> None:
         h, w = int(image_size[0]), int(image_size[1])
         if h % 32 or w % 32 or h <= 0 or w <= 0:
@@ -159,13 +160,17 @@ class DepthPredictor:
             return decision, None
         measurements = self.buffer.best_measurement_frames(self.n_measurement_frames)
         pose_t, k_t = _t(pose, self.device), _t(k, self.device)
-        depths, self.state = self.net.step(
-            norm, pose_t, k_t,
-            [m.features_half for _, m in measurements], [_t(p, self.device) for p, _ in measurements],
-            state=self.state, previous_pose=self.previous_pose, previous_depth=self.previous_depth, ref_features=feats,
-        )
-        self.previous_depth = depths[0][:, None]
-        self.previous_pose = pose_t
+        meas_feats = [m.features_half for _, m in measurements]
+        meas_poses = [_t(p, self.device) for p, _ in measurements]
+        if self.net.recurrent:
+            depths, self.state = self.net.step(
+                norm, pose_t, k_t, meas_feats, meas_poses,
+                state=self.state, previous_pose=self.previous_pose, previous_depth=self.previous_depth, ref_features=feats,
+            )
+            self.previous_depth = depths[0][:, None]
+            self.previous_pose = pose_t
+        else:  # PairNet: no state to carry
+            depths, _ = self.net.step(norm, pose_t, k_t, meas_feats, meas_poses, ref_features=feats)
         pred = Prediction(int(index), _numpy(depths[0][0]), k, small, [m.index for _, m in measurements])
         if self.with_baseline:
             pred.baseline_depth = _numpy(plane_sweep_depth(

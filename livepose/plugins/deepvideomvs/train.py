@@ -1,4 +1,5 @@
-"""Training FusionNet: the plugin's :class:`FusionNetRecipe` (``livepose train method=deepvideomvs``).
+"""Training FusionNet or PairNet: the plugin's :class:`FusionNetRecipe` (``livepose train method=deepvideomvs``,
+``method.network=pair`` for the pair network).
 
 The core (:func:`livepose.core.training.run_recipe`) owns the run folder, seeding (before
 the network is built, so two runs with one seed give one network), threads, resume,
@@ -11,6 +12,14 @@ its measurement frames from the earlier ones by the original's penalty. The Conv
 runs along the run, its hidden state warped with the ground-truth depth at 1/32 (as
 the original trains). Loss: the original's "L1-inv", mean |1/gt - 1/pred| over valid
 pixels at the five scales, averaged over the predicted keyframes.
+
+PairNet (``method.network=pair``) has no state, so every keyframe of the run is predicted,
+its measurement frames the best of the run's *other* keyframes (earlier or later) by the
+same penalty. With ``sequence_length=2`` and ``n_measurement_frames=1`` this is the
+original pairnet training (pairs, each frame predicted once from the other: "two-way").
+``method.train.init`` may name a weights file of the other network: only the modules both
+have are taken (:func:`~.weights.load_shared_modules`; the original went the other way,
+initialising FusionNet from a trained pairnet).
 
 Optionally (``method.train.cost_volume_loss`` > 0, our addition, not the original's) the
 raw cost volume is supervised too: a softmax over its planes is pulled towards the plane
@@ -47,12 +56,15 @@ from livepose.core.training.metrics import depth_errors, mean_depth_errors
 from .config import DeepVideoMVSTrainConfig
 from .geometry import pose_distance
 from .keyframes import measurement_penalty
-from .model import FusionNet, FusionNetWidths
+from .model import FusionNet, FusionNetWidths, PairNet, build_network
 from .predictor import DepthPredictor
-from .weights import checkpoint_meta, load_checkpoint
+from .weights import checkpoint_meta, load_shared_modules
 
-__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "cost_volume_loss", "evaluate_depth",
-           "FusionNetRecipe"]
+__all__ = ["sample_keyframe_run", "make_batch_source", "fusionnet_loss", "pairnet_loss", "cost_volume_loss",
+           "evaluate_depth", "FusionNetRecipe"]
+
+#: the validation's name of each network's figures (``depth_metrics.json``)
+SYSTEM_NAMES = {"fusion": "fusionnet", "pair": "pairnet"}
 
 
 def sample_keyframe_run(scene: SceneCache, length: int, keyframe_distance: float, rng: np.random.Generator) -> Optional[list[int]]:
@@ -68,14 +80,18 @@ def sample_keyframe_run(scene: SceneCache, length: int, keyframe_distance: float
     return None
 
 
-def _measurements(poses: Sequence[np.ndarray], j: int, n: int) -> list[int]:
-    """Positions (< j) of the best ``n`` measurement keyframes for keyframe j (the buffer's penalty)."""
+def _measurements(poses: Sequence[np.ndarray], j: int, n: int, candidates: Optional[Sequence[int]] = None) -> list[int]:
+    """Positions of the best ``n`` measurement keyframes for keyframe j (the buffer's penalty).
+
+    ``candidates``: the positions to choose from; None = the earlier ones (< j), as the buffer.
+    """
+    cand = list(range(j)) if candidates is None else [int(i) for i in candidates]
     pen = []
-    for i in range(j):
+    for i in cand:
         _, r, t = pose_distance(poses[j], poses[i])
         pen.append(measurement_penalty(r, t))
-    n = min(n, j)
-    return [int(i) for i in np.argpartition(np.asarray(pen), n - 1)[:n]]
+    n = min(n, len(cand))
+    return [cand[int(i)] for i in np.argpartition(np.asarray(pen), n - 1)[:n]]
 
 
 def _color_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -84,8 +100,12 @@ def _color_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return (x * 255.0).astype(np.float32)
 
 
-def make_batch_source(scenes: Sequence[SceneCache], tcfg: DeepVideoMVSTrainConfig):
-    """``make_batches(split, rng)`` for the harness: every random choice comes from ``rng``."""
+def make_batch_source(scenes: Sequence[SceneCache], tcfg: DeepVideoMVSTrainConfig, recurrent: bool = True):
+    """``make_batches(split, rng)`` for the harness: every random choice comes from ``rng``.
+
+    ``recurrent`` (FusionNet): keyframe j measures with earlier keyframes only; else (PairNet)
+    with the best of all the other keyframes of its run.
+    """
     batch_size, length, n_meas = tcfg.batch_size, tcfg.sequence_length, tcfg.n_measurement_frames
     kf_dist = tcfg.keyframe_pose_distance
     scale_range = tcfg.scale_augmentation or [1.0, 1.0]
@@ -110,14 +130,20 @@ def make_batch_source(scenes: Sequence[SceneCache], tcfg: DeepVideoMVSTrainConfi
                 poses.append(p)
                 ks.append(frames[0].intrinsics)
             # measurement choice per sample (pose layouts differ); min(n, j) frames for keyframe j
-            meas_per_sample = [[_measurements(list(p), j, n_meas) if j else [] for j in range(length)] for p in poses]
+            if recurrent:
+                meas_per_sample = [[_measurements(list(p), j, n_meas) if j else [] for j in range(length)] for p in poses]
+                n_per_keyframe = [min(n_meas, j) for j in range(length)]
+            else:
+                meas_per_sample = [[_measurements(list(p), j, n_meas, [i for i in range(length) if i != j])
+                                    for j in range(length)] for p in poses]
+                n_per_keyframe = [min(n_meas, length - 1)] * length
             yield {
                 "images": torch.as_tensor(np.stack(images)).permute(0, 1, 4, 2, 3).contiguous(),  # (B, L, 3, h, w) 0..255
                 "depths": torch.as_tensor(np.stack(depths), dtype=torch.float32),  # (B, L, h, w)
                 "poses": torch.as_tensor(np.stack(poses), dtype=torch.float32),  # (B, L, 4, 4)
                 "intrinsics": torch.as_tensor(np.stack(ks), dtype=torch.float32),  # (B, 3, 3)
                 "measurements": meas_per_sample,
-                "n_meas": [min(n_meas, j) for j in range(length)],
+                "n_meas": n_per_keyframe,
                 "detach_measurements": detach,
                 "cost_volume_loss": cv_weight,
             }
@@ -134,7 +160,7 @@ def _l1_inv(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return (1.0 / g[valid] - 1.0 / pred[valid]).abs().mean()
 
 
-def cost_volume_loss(cost: torch.Tensor, gt: torch.Tensor, net: FusionNet) -> torch.Tensor:
+def cost_volume_loss(cost: torch.Tensor, gt: torch.Tensor, net: FusionNet | PairNet) -> torch.Tensor:
     """Cross-entropy of softmax-over-planes(cost) against the ground-truth plane.
 
     Args:
@@ -208,7 +234,41 @@ def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tens
     return total / (length - 1), figures
 
 
-def evaluate_depth(net: FusionNet, size: tuple[int, int], scenes: Sequence[SceneCache], n_meas: int = 2,
+def pairnet_loss(net: PairNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
+    """Every keyframe of each run predicted from its measurement frames (no state); the summed five-scale
+    L1-inv (+ the cost-volume term), averaged over keyframes."""
+    batch = to_device(batch, next(net.parameters()).device)
+    images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
+    b, length = images.shape[:2]
+    feats = net.features(images.flatten(0, 1))
+    feats = [f.unflatten(0, (b, length)) for f in feats]
+    poses, k, depths = batch["poses"], batch["intrinsics"], batch["depths"]
+    cv_weight = float(batch.get("cost_volume_loss", 0.0))
+    total, full, cv_total = images.new_zeros(()), images.new_zeros(()), images.new_zeros(())
+    for j in range(length):
+        n = batch["n_meas"][j]
+        meas_feats = [torch.stack([feats[0][s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+        if batch.get("detach_measurements", False):
+            meas_feats = [m.detach() for m in meas_feats]
+        meas_poses = [torch.stack([poses[s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+        extras: dict[str, torch.Tensor] = {}
+        preds, _ = net.step(images[:, j], poses[:, j], k, meas_feats, meas_poses,
+                            ref_features=tuple(f[:, j] for f in feats), extras=extras if cv_weight > 0 else None)
+        gt = depths[:, j]
+        losses = [_l1_inv(p, gt) for p in preds]
+        total = total + sum(losses)
+        full = full + losses[0].detach()
+        if cv_weight > 0:
+            cv = cost_volume_loss(extras["cost_volume"], gt, net)
+            total = total + cv_weight * cv
+            cv_total = cv_total + cv.detach()
+    figures = {"l1_inv_full": float(full) / length}
+    if cv_weight > 0:
+        figures["cost_volume_ce"] = float(cv_total) / length
+    return total / length, figures
+
+
+def evaluate_depth(net: FusionNet | PairNet, size: tuple[int, int], scenes: Sequence[SceneCache], n_meas: int = 2,
                    with_baseline: bool = True, keyframe_distance: float = 0.1) -> dict[str, Any]:
     """Online prediction over each scene's frames; DVMVS depth metrics per scene, network and baseline."""
     out: dict[str, Any] = {}
@@ -223,7 +283,7 @@ def evaluate_depth(net: FusionNet, size: tuple[int, int], scenes: Sequence[Scene
             rows.append(depth_errors(pred.depth, f.depth))
             if with_baseline:
                 base_rows.append(depth_errors(pred.baseline_depth, f.depth))
-        out[scene.name] = {"fusionnet": mean_depth_errors(rows)}
+        out[scene.name] = {SYSTEM_NAMES[net.network]: mean_depth_errors(rows)}
         if with_baseline:
             out[scene.name]["plane_sweep"] = mean_depth_errors(base_rows)
     return out
@@ -239,27 +299,30 @@ def _flat(metrics: Mapping[str, Any], keys=("abs_rel", "abs_error", "rmse", "del
 
 
 class FusionNetRecipe(TrainRecipe):
-    """FusionNet's training: keyframe runs from the training scenes, the L1-inv loss (+ the cost-volume term),
-    the online predictor scored on the validation scenes. Exported as float16 (the shipped file's size halves)."""
+    """FusionNet's or PairNet's training (``method.network``): keyframe runs from the training scenes, the L1-inv
+    loss (+ the cost-volume term), the online predictor scored on the validation scenes. Exported as float16
+    (the shipped file's size halves)."""
 
     export_dtype = "float16"
     devices = ("cpu", "cuda")  # loss and validation compute on the network's device (fusionnet_loss, DepthPredictor)
     bn_recalibration_batches = 0  # optim.bn_recalibration_batches=50 trained the shipped network (docs/deepvideomvs.md)
 
-    def setup(self, ctx: TrainContext) -> FusionNet:
+    def setup(self, ctx: TrainContext) -> FusionNet | PairNet:
         tcfg: DeepVideoMVSTrainConfig = ctx.method.train
         self.tcfg = tcfg
         self.size = (int(tcfg.image_size[0]), int(tcfg.image_size[1]))
+        network = ctx.method.network
+        self.init_modules: list[str] = []
         if tcfg.init:
-            net, _ = load_checkpoint(Path(tcfg.init), key="method.train.init")
+            net, self.init_modules = load_shared_modules(Path(tcfg.init), network, key="method.train.init")
         else:
-            net = FusionNet(FusionNetWidths.from_mapping(tcfg.model, key="method.train.model"))
+            net = build_network(network, FusionNetWidths.from_mapping(tcfg.model, key="method.train.model"))
         data = ctx.data
         self.train_configs = scene_configs(data.get("train_scenes"))
         self.val_configs = scene_configs(data.get("val_scenes"))
         train_scenes = open_scenes(self.train_configs, self.size, int(data.get("stride") or 1), data.get("max_frames"))
         self.val_scenes = open_scenes(self.val_configs, self.size, 1, data.get("val_max_frames"))
-        self.make_batches = make_batch_source(train_scenes, tcfg)
+        self.make_batches = make_batch_source(train_scenes, tcfg, recurrent=net.recurrent)
         self.last_eval: dict[str, Any] = {}
         self.net = net
         return net
@@ -267,10 +330,10 @@ class FusionNetRecipe(TrainRecipe):
     def batches(self, split: str, rng: np.random.Generator) -> Iterator[dict]:
         return self.make_batches(split, rng)
 
-    def loss(self, model: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
-        return fusionnet_loss(model, batch)
+    def loss(self, model: FusionNet | PairNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
+        return fusionnet_loss(model, batch) if model.recurrent else pairnet_loss(model, batch)
 
-    def validate(self, model: FusionNet) -> Optional[dict[str, float]]:
+    def validate(self, model: FusionNet | PairNet) -> Optional[dict[str, float]]:
         if not self.val_scenes:
             return None
         self.last_eval = evaluate_depth(model, self.size, self.val_scenes, self.tcfg.n_measurement_frames,
@@ -278,9 +341,9 @@ class FusionNetRecipe(TrainRecipe):
         return _flat(self.last_eval)
 
     def meta(self) -> dict[str, Any]:
-        return {**checkpoint_meta(self.net, self.size), "train": asdict(self.tcfg),
+        return {**checkpoint_meta(self.net, self.size), "train": asdict(self.tcfg), "init_modules": self.init_modules,
                 "train_scenes": self.train_configs, "val_scenes": self.val_configs}
 
-    def finish(self, model: FusionNet, out_dir: Path) -> dict[str, Any]:
+    def finish(self, model: FusionNet | PairNet, out_dir: Path) -> dict[str, Any]:
         (out_dir / "depth_metrics.json").write_text(json.dumps(self.last_eval, indent=2))
         return {"depth_metrics": self.last_eval}
