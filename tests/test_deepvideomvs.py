@@ -211,7 +211,7 @@ def test_livepose_checkpoint_roundtrip_and_errors(tmp_path):
     with pytest.raises(DataFormatError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
     torch.save({"state_dict": {}}, tmp_path / "bad.pt")
-    with pytest.raises(DataFormatError, match="livepose FusionNet checkpoint"):
+    with pytest.raises(DataFormatError, match="livepose DeepVideoMVS checkpoint"):
         load_checkpoint(tmp_path / "bad.pt")
 
 
@@ -305,13 +305,17 @@ def test_predictor_resets_recurrent_state_when_tracking_is_lost():
 
 
 def _parts(tmp_path, **overrides):
-    """The method built from its typed config (checked as ``livepose run`` checks it) with a tiny random network."""
+    """The method built from its typed config (checked as ``livepose run`` checks it) with a tiny random network
+    of ``overrides["network"]`` (fusion by default)."""
     from livepose.core.method_config import build_method
     from livepose.core.plugins import get_method
+    from livepose.plugins.deepvideomvs.model import build_network
 
     torch.manual_seed(0)
-    save_checkpoint(FusionNet(TINY), tmp_path / "tiny.pt", (64, 64))
-    return build_method(get_method("deepvideomvs"), {"weights": str(tmp_path / "tiny.pt"), "voxel_size": 0.1, **overrides})
+    network = overrides.get("network", "fusion")
+    save_checkpoint(build_network(network, TINY), tmp_path / f"tiny_{network}.pt", (64, 64))
+    return build_method(get_method("deepvideomvs"), {"weights": str(tmp_path / f"tiny_{network}.pt"), "voxel_size": 0.1,
+                                                     **overrides})
 
 
 def _bundle(bundle_id, indices, poses, hw=(48, 64)):
@@ -323,8 +327,10 @@ def _bundle(bundle_id, indices, poses, hw=(48, 64)):
     return Bundle(bundle_id, frames, np.stack(poses))
 
 
-def test_integrate_then_deintegrate_is_exact_and_memory_counts_depths(tmp_path):
-    parts = _parts(tmp_path)
+@pytest.mark.parametrize("network", ["fusion", "pair"])
+def test_integrate_then_deintegrate_is_exact_and_memory_counts_depths(tmp_path, network):
+    parts = _parts(tmp_path, network=network)
+    assert parts.info["network"] == network
     assert parts.info["integration"] == "linear (TSDF)"
     rec = parts.new_reconstruction()
     empty_bytes = rec.memory_bytes()

@@ -52,6 +52,7 @@ def test_table1_sweeps_the_four_strategies_and_table2_rows_set_method_and_strate
     assert cfg.hydra.sweep.dir == "outputs/experiments/table1/deepvideomvs_synthetic"
     want = {"a": ("neuralrecon", "deintegrate", {}), "b": ("neuralrecon", "from_scratch", {}),
             "c": ("neuralrecon", "from_scratch", {"weights": "static"}), "d": ("deepvideomvs", "deintegrate", {}),
+            "e": ("deepvideomvs", "deintegrate", {"network": "pair"}),
             "f": ("deepvideomvs", "deintegrate", {"recompute_depth_on_update": True})}
     assert _sweep_config(["experiment=table2"]).hydra.sweeper.params["+table2_row"] == ",".join(want)
     for row, (method, strategy, keys) in want.items():

@@ -45,13 +45,15 @@ def check_image_size(size: Any, key: str) -> tuple[int, int]:
 class DeepVideoMVSTrainConfig:
     """``livepose train method=deepvideomvs`` (docs/deepvideomvs.md, "Training")."""
 
-    model: Dict[str, Any] = setting(TRAIN_WIDTHS, "FusionNet widths of a network trained from scratch (keys of "
+    model: Dict[str, Any] = setting(TRAIN_WIDTHS, "widths of a network trained from scratch (keys of "
                                                   "FusionNetWidths: mnasnet_alpha fpn_channels hyper_channels n_planes "
                                                   "min_depth max_depth)")
     image_size: List[int] = setting([128, 160], "[height, width] network input, multiples of 32")
     batch_size: int = setting(2, "samples per step", ge=1)
-    sequence_length: int = setting(4, "keyframes per sample; the first only serves as a measurement frame", ge=2)
-    n_measurement_frames: int = setting(2, "measurement frames per predicted keyframe (fewer for the first ones)", ge=1)
+    sequence_length: int = setting(4, "keyframes per sample; fusion: the first only serves as a measurement "
+                                              "frame; pair: every one is predicted from the others", ge=2)
+    n_measurement_frames: int = setting(2, "measurement frames per predicted keyframe (fusion: fewer for the first "
+                                                  "ones; pair: at most sequence_length - 1)", ge=1)
     keyframe_pose_distance: float = setting(0.1, "combined pose distance between the sampled keyframes", ge=0)
     scale_augmentation: Optional[List[float]] = setting(
         [0.666, 1.5], "[low, high]: depth and translation scaled together by a log-uniform factor (geometry stays "
