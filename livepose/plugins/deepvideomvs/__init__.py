@@ -1,8 +1,9 @@
-"""The `deepvideomvs` method plugin: FusionNet depth per keyframe, fused into the core TSDF.
+"""The `deepvideomvs` method plugin: FusionNet (or PairNet) depth per keyframe, fused into the core TSDF.
 
 DeepVideoMVS (Duzceker et al., CVPR 2021) predicts a depth map per keyframe from the
-keyframe, measurement frames chosen from a keyframe buffer, and a ConvLSTM state carried
-along the video; livepose fuses the depths into a TSDF, so de-integration is exact.
+keyframe, measurement frames chosen from a keyframe buffer, and (the fusion network) a
+ConvLSTM state carried along the video; ``method.network=pair`` selects its pair network,
+which has no state. livepose fuses the depths into a TSDF, so de-integration is exact.
 See docs/deepvideomvs.md. Options: :class:`~.config.DeepVideoMVSConfig` (no yaml).
 Heavy imports (torch) happen in ``build`` and the training recipe only.
 """
@@ -28,7 +29,7 @@ def register_methods():
     return [
         MethodSpec(
             name="deepvideomvs",
-            description="DeepVideoMVS FusionNet depth per keyframe fused into a TSDF; exact de-integration",
+            description="DeepVideoMVS FusionNet or PairNet depth per keyframe fused into a TSDF; exact de-integration",
             build=_build,
             deintegration="exact",
             needs_depth=False,
