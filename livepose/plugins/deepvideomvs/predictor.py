@@ -4,8 +4,9 @@ For each offered frame: keyframe decision (buffer of 30); for a new keyframe, th
 measurement frames from the buffer, the averaged cost volume, encoder, (FusionNet only)
 the ConvLSTM whose hidden state is warped by the previous prediction splatted into this
 view, and the decoder. PairNet keeps no state: nothing is warped, kept or reset between
-keyframes, so a keyframe's depth depends on it and its measurement frames alone. Features of buffered keyframes are cached (they depend on the image
-only), so each keyframe's backbone runs once.
+keyframes, so a keyframe's depth depends on it and its measurement frames alone. Features
+of buffered keyframes are cached (they depend on the image only), so each keyframe's
+backbone runs once.
 
 The network's device (``method.device``) is where every tensor of this module lives:
 images, poses and intrinsics go there as they enter, the cached features and the LSTM
