@@ -102,6 +102,30 @@ def test_table2_layout_letters_rows_and_ranks_every_row_per_method():
         format_table(rows, table=3)
 
 
+def test_table2_rows_run_as_paper_rows_keep_the_papers_letters_and_order(tmp_path, capsys):
+    """experiment=table2 records each run's row (metrics.json table2_row): the report prints (d), (e), (f)
+    in that order whatever the variant labels sort to, also when only the DeepVideoMVS rows were run."""
+    dv = {"method": "deepvideomvs", "integration": "Linear (TSDF)", "strategy": "deintegrate", "dataset": "dvmvs",
+          "scene": "hololens-000", "latency_new_ms": 1000.0, "latency_update_ms": 60.0}
+    runs = {"d": ({"method.network": "fusion", "method.recompute_depth_on_update": False}, 0.153),
+            "e": ({"method.network": "pair", "method.recompute_depth_on_update": False}, 0.149),
+            "f": ({"method.network": "fusion", "method.recompute_depth_on_update": True}, 0.157)}
+    for letter, (inputs, fscore) in runs.items():
+        d = tmp_path / "t2" / letter
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({**dv, "fscore": fscore, "table2_row": letter,
+                                                    "fingerprint_inputs": {"method.name": "deepvideomvs", **inputs}}))
+    assert cli(["report", "--table", "2", str(tmp_path / "t2")]) == 0
+    lines = (tmp_path / "t2" / "table.md").read_text().splitlines()
+    assert [ln.split("|")[1].strip() for ln in lines[3:6]] == ["(d)", "(e)", "(f)"]
+    assert "network=pair" in lines[4] and "recompute_depth_on_update=true" in lines[5]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "metrics.json").write_text(json.dumps({**dv, "table2_row": "<b>x</b>"}))
+    assert cli(["report", str(bad)]) == 1
+    assert "'table2_row' must be a short row name" in capsys.readouterr().err
+
+
 def test_missing_values_print_as_a_dash():
     text = format_table([{"method": "m", "strategy": "deintegrate", "acc": None, "fscore": float("nan")}])
     row = text.splitlines()[2]

@@ -868,6 +868,18 @@ def _metrics(cfg: Any, settings: RunSettings, setup: _Setup, evaluator: Any, eve
         seed=settings.seed,
         fingerprint=setup.fingerprint,
         fingerprint_inputs=setup.inputs,
+        table2_row=_table2_row(),
         **code_version(),
     )
     return out
+
+
+def _table2_row() -> Optional[str]:
+    """The paper's Table 2 row this run is (``+table2_row=e`` of ``experiment=table2``), for the report's letters."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        choice = HydraConfig.get().runtime.choices.get("table2_row")
+    except Exception:  # noqa: BLE001 - not run through Hydra (a script, the bench): no row
+        return None
+    return str(choice) if choice else None

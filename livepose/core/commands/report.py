@@ -41,7 +41,7 @@ from livepose.core.evaluation.table import (AVERAGED_KEYS, STRATEGY_LABELS, aggr
                                             variant_labels)
 
 CSV_COLUMNS = ("method", "integration", "strategy", "variant", *AVERAGED_KEYS, "n_scenes", "n_scored_scenes", "unscored_scenes",
-               "n_runs", "n_unscored_runs", "scenes")
+               "n_runs", "n_unscored_runs", "scenes", "table2_row")
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:

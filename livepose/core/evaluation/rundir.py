@@ -50,7 +50,7 @@ def read_metrics(path: Path) -> dict[str, Any]:
 
 
 #: metrics.json fields the report reads, and the JSON types each may have
-_TEXT_FIELDS = ("method", "strategy", "integration", "dataset", "scene", "posestream")
+_TEXT_FIELDS = ("method", "strategy", "integration", "dataset", "scene", "posestream", "table2_row")
 _NUMBER_FIELDS = ("acc", "comp", "chamfer", "prec", "recall", "fscore", "latency_new_ms", "latency_update_ms",
                   "n_frames", "n_checkpoints", "n_unscored_checkpoints")
 _MAPPING_FIELDS = ("method_config", "filter", "fingerprint_inputs")
@@ -69,6 +69,10 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
             raise DataFormatError(f"{path}: field {k!r} must be a non-empty string, got {json.dumps(v)[:60]}")
         if v is not None and not isinstance(v, (str, int)) or isinstance(v, bool):
             raise DataFormatError(f"{path}: field {k!r} must be a string, got {json.dumps(v)[:60]}")
+    row = data.get("table2_row")
+    if row is not None and not (isinstance(row, str) and 0 < len(row) <= 8 and row.replace("_", "").isalnum()):
+        raise DataFormatError(f"{path}: field 'table2_row' must be a short row name such as \"e\" (letters, digits, _), "
+                              f"got {json.dumps(row)[:60]}")
     for k in _NUMBER_FIELDS:
         v = data.get(k)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):

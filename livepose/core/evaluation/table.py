@@ -185,6 +185,8 @@ def aggregate_rows(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         row["n_unscored_runs"] = null_runs
         row["n_runs"] = sum(len(v) for v in per_scene.values())
         row["scenes"] = ";".join(_scene_name(d, s) for d, s in per_scene)
+        paper_rows = {r.get("table2_row") for scene_runs in per_scene.values() for r in scene_runs}
+        row["table2_row"] = next(iter(paper_rows)) if len(paper_rows) == 1 else None  # the paper's Table 2 letter
         out.append(row)
     return out
 
@@ -338,6 +340,8 @@ def format_table(rows: Sequence[dict[str, Any]], table: int = 1) -> str:
     Table 2: a heading row per method, then one lettered row per (strategy, variant) with
     F-score and latencies; within each method the best F-score is bold and the second
     underlined, every row competing (the paper's (b) from scratch is the upper bound there).
+    A row run as one of the paper's rows (``experiment=table2``: metrics.json ``table2_row``)
+    keeps the paper's letter and comes first, in letter order; the others are lettered in turn.
     """
     if table == 2:
         return _format_table2(rows)
@@ -380,6 +384,8 @@ def _format_table2(rows: Sequence[dict[str, Any]]) -> str:
     letter = 0
     for method in method_order:
         group = [r for r in ordered if str(r.get("method", "?")) == method]
+        # rows run as a paper row (experiment=table2, +table2_row=e) keep its letter and order
+        group.sort(key=lambda r: (0, str(r["table2_row"])) if r.get("table2_row") else (1, ""))
         ranks = _ranks(group, columns)
         integration = next((str(r.get("integration")) for r in group if r.get("integration")), "")
         heading = f"**{method}**" + (f" ({integration})" if integration else "")
@@ -387,7 +393,9 @@ def _format_table2(rows: Sequence[dict[str, Any]]) -> str:
         for r in group:
             cells = []
             for _, key, _ in columns:
-                if key == "letter":
+                if key == "letter" and r.get("table2_row"):
+                    text = f"({r['table2_row']})"
+                elif key == "letter":
                     text = f"({chr(ord('a') + letter)})" if letter < 26 else f"({letter + 1})"
                 elif key == "n_scenes":
                     text = scenes_cell(r)
