@@ -20,12 +20,16 @@ from livepose.core.errors import ConfigError
 from livepose.core.validation import setting
 
 __all__ = ["NeuralReconMethodConfig", "NeuralReconTrainConfig", "NetworkOverrides", "TrainNetwork",
-           "EMPTY_FRAGMENT", "Z_PLACEMENTS"]
+           "EMPTY_FRAGMENT", "Z_PLACEMENTS", "TRAIN_TARGETS"]
 
 #: what a G+ pass does when no voxel survives an occupancy test (docs/neuralrecon.md)
 EMPTY_FRAGMENT = ("keep", "clear")
 #: where the fragment volume sits vertically (``geometry.place_fragment_volume``)
 Z_PLACEMENTS = ("floor", "centre")
+#: the ground truth a training step is supervised with (``method.train.target``, docs/neuralrecon.md):
+#: integrated = the GT depths of the keyframes of the bundles integrated now, at the poses they are
+#: integrated with; live = the paper's Eq. 1, every frame up to t at the pose the stream holds for it at t
+TRAIN_TARGETS = ("integrated", "live")
 
 
 def _node(cls: type, doc: str) -> Any:
@@ -116,8 +120,16 @@ class NeuralReconTrainConfig:
     chain_calls: int = setting(0, "0: an update episode is context bundle + target + G- + G+; N > 0: replay the N "
                                   "trace calls before the update (no loss, earlier updates included), supervise G- "
                                   "and G+ only", ge=0)
+    target: str = setting("integrated", "the ground truth of each supervised step at trace time t: integrated = "
+                                        "the GT depths of the keyframes of the bundles integrated now, at their "
+                                        "integrated poses | live = the paper's Eq. 1: every frame up to t at the "
+                                        "pose the stream holds for it at t")
     init: Optional[str] = setting(None, "start from these weights (a final.pt of livepose train)")
     model: TrainNetwork = _node(TrainNetwork, "the network trained (NeuralReconConfig fields)")
+
+    def __post_init__(self) -> None:
+        if self.target not in TRAIN_TARGETS:
+            raise ConfigError(f"method.train.target: expected {' | '.join(TRAIN_TARGETS)}, got {self.target!r}")
 
 
 @dataclass

@@ -93,6 +93,20 @@ def back_project(points: torch.Tensor, features: torch.Tensor, proj: torch.Tenso
     return torch.cat([mean_feat, z_norm[:, None]], 1), count
 
 
+def _misses_box(corners_cam: np.ndarray, k: np.ndarray, shape: tuple, trunc: float, max_depth: float) -> bool:
+    """True when the view's frustum (1 pixel wider, to max_depth + trunc) misses the points' box: (8, 3) corners in camera coordinates.
+
+    Each frustum bound is linear in the camera coordinates, so a box whose eight corners are
+    all outside one bound has no point inside: the exact, conservative cull of a view.
+    """
+    x, y, z = corners_cam.T
+    h, w = shape
+    bounds = (z - 1e-6, max_depth + trunc - z,
+              k[0, 0] * x + (k[0, 2] + 1.0) * z, (w + 1.0 - k[0, 2]) * z - k[0, 0] * x,
+              k[1, 1] * y + (k[1, 2] + 1.0) * z, (h + 1.0 - k[1, 2]) * z - k[1, 1] * y)
+    return any(bool(np.all(b < 0)) for b in bounds)
+
+
 def fuse_tsdf_at(points: np.ndarray, depths: list[np.ndarray], intrinsics: list[np.ndarray], poses: np.ndarray,
                  trunc: float, max_depth: float = 3.0) -> np.ndarray:
     """Live ground-truth TSDF (normalised by ``trunc``) at world ``points`` (P, 3).
@@ -105,8 +119,14 @@ def fuse_tsdf_at(points: np.ndarray, depths: list[np.ndarray], intrinsics: list[
     p = np.asarray(points, dtype=np.float64)
     total = np.zeros(len(p))
     weight = np.zeros(len(p))
+    if len(p) == 0:
+        return np.ones(0, dtype=np.float32)
+    lo, hi = p.min(0), p.max(0)
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(8, 3)
     for depth, k, pose in zip(depths, intrinsics, poses):
         world_to_cam = np.linalg.inv(pose)
+        if _misses_box(corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3], k, depth.shape, trunc, max_depth):
+            continue  # no point can be observed: skipping it changes nothing (the live target's many far frames)
         cam = p @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
         z = cam[:, 2]
         ok = z > 1e-6

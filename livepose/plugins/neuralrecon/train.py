@@ -1,11 +1,11 @@
-"""``livepose train method=neuralrecon``: G+ and G- trained with the time-dependent ground truth.
+"""``livepose train method=neuralrecon``: G+ and G- trained with a time-dependent ground truth.
 
 Data. Each training scene is replayed through the core scheduler (:class:`OnlineSession`,
 strategy ``deintegrate``) with a pose stream (``method.train.posestream``, by default the
 ``simulated`` / ``scannet_like`` stream), and the sequence of calls the scheduler makes
-(integrate bundle, de-integrate stale bundle, re-integrate with new poses) is recorded
-once: the *trace*. Frames are decoded at the network size by the shared
-:class:`~livepose.core.training.data.SceneCache`.
+(integrate bundle, de-integrate stale bundle, re-integrate with new poses), each with the
+time step t at which it made it, is recorded once: the *trace*. Frames are decoded at the
+network size by the shared :class:`~livepose.core.training.data.SceneCache`.
 
 Episodes (one optimiser step each; every choice comes from the harness's ``rng``):
 
@@ -15,11 +15,19 @@ Episodes (one optimiser step each; every choice comes from the harness's ``rng``
 - *integration episode*: two or three consecutive integrations (G+ only).
 
 Each episode starts from an empty scene. After every step the loss (occupancy BCE +
-log-TSDF L1, per level, as NeuralRecon) is taken against the live ground truth of that
-moment, the paper's Eq. 1: the GT depths of the frames integrated *now*, each fused with
-the pose it is integrated with now (:func:`geometry.fuse_tsdf_at`, NeuralRecon's fusion
-rule, one truncation of 3 voxels per level). The hidden state passed between steps is
-detached (truncated back-propagation, one step deep).
+log-TSDF L1, per level, as NeuralRecon) is taken against the ground truth of that moment
+(``method.train.target``), fused with NeuralRecon's rule (:func:`geometry.fuse_tsdf_at`, one
+truncation of 3 voxels per level) at the query voxels:
+
+- ``integrated`` (default): the GT depths of the keyframes of the bundles the episode holds
+  integrated *now*, each at the pose it is integrated with now. Not the paper's Eq. 1: it
+  leaves out the frames that are no keyframe and the bundles not (or no longer) integrated,
+  and keeps a bundle's integrated poses after the stream moved them.
+- ``live``: the paper's Eq. 1 (:func:`live_views`): the GT depth of every frame of the stream
+  up to the call's time t, each at the pose the stream holds for it at t
+  (``PoseStream.poses_at``); frames lost at t are left out.
+
+The hidden state passed between steps is detached (truncated back-propagation, one step deep).
 """
 
 from __future__ import annotations
@@ -27,30 +35,36 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from collections import OrderedDict
 from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
 
 from livepose.core.errors import ConfigError, DataFormatError
-from livepose.core.interfaces import Deintegrator, Frame, Integrator, MethodParts, Reconstruction
+from livepose.core.interfaces import Deintegrator, Frame, Integrator, MethodParts, Reconstruction, pose_is_valid
 from livepose.core.training import TrainContext, TrainRecipe, batchnorm_recalibration, load_final_weights
 from livepose.core.training.data import scene_configs
-from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
+from livepose.plugins.neuralrecon.config import TRAIN_TARGETS, NeuralReconMethodConfig
 from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig
 
-__all__ = ["Call", "record_trace", "make_episodes", "make_chain_episodes", "run_episode", "NeuralReconRecipe",
-           "network_config", "export_weights"]
+__all__ = ["Call", "record_trace", "make_episodes", "make_chain_episodes", "run_episode", "live_views",
+           "NeuralReconRecipe", "network_config", "export_weights"]
 
 
 @dataclass
 class Call:
-    """One scheduler call: ``op`` ('integrate' | 'deintegrate'), frame indices, (N, 4, 4) poses."""
+    """One scheduler call: ``op`` ('integrate' | 'deintegrate'), frame indices, (N, 4, 4) poses.
+
+    ``t``: the time step (newest frame index) at which the scheduler made it; the live target
+    fuses the frames up to ``t`` at the stream's poses at ``t`` (-1: unknown, refused there).
+    """
 
     op: str
     frames: tuple
     poses: np.ndarray
+    t: int = -1
 
 
 class _NullScene(Reconstruction):
@@ -94,7 +108,10 @@ def record_trace(stream: Any, n_frames: int, filter_cfg: Any = None) -> list[Cal
         others = {f: p for f, p in issued.items() if f != t}
         if others:
             session.update_poses(others)
+        before = len(log)
         session.step()
+        for call in log[before:]:
+            call.t = t
     return log
 
 
@@ -109,7 +126,10 @@ def make_episodes(trace: list[Call]) -> list[list[Call]]:
     """Every update episode the trace offers (see the module docstring)."""
     episodes = []
     for j, call in _updates(trace):
-        target = Call("integrate", call.frames, call.poses)
+        # the target's integration with the poses it is de-integrated with: the trace's last one (its time t)
+        own = next((c for c in reversed(trace[:j]) if c.op == "integrate" and c.frames == call.frames
+                    and np.array_equal(c.poses, call.poses)), None)
+        target = Call("integrate", call.frames, call.poses, own.t if own is not None else call.t)
         ctx = next((c for c in reversed(trace[:j]) if c.op == "integrate" and set(c.frames) != set(call.frames)), None)
         episodes.append(([ctx] if ctx is not None else []) + [target, call, trace[j + 1]])
     return episodes
@@ -150,26 +170,66 @@ class _Scene:
 
     ``chain_calls`` 0: the short update episodes of :func:`make_episodes` (supervised: the
     target's integration, de-integration, re-integration); > 0: those of
-    :func:`make_chain_episodes` (supervised: the last two calls).
+    :func:`make_chain_episodes` (supervised: the last two calls). ``stream``: the pose stream
+    the trace was recorded with (the live target reads its poses at t; None: no live target).
     """
 
-    def __init__(self, cache: Any, trace: list[Call], chain_calls: int = 0) -> None:
+    #: live views kept per scene (the calls of one episode share few times t)
+    live_cache_size = 8
+
+    def __init__(self, cache: Any, trace: list[Call], chain_calls: int = 0, stream: Any = None,
+                 n_frames: Optional[int] = None) -> None:
         self.cache = cache
         self.trace = trace
+        self.stream = stream
+        self.n_frames = n_frames
         self.integrations = [i for i, c in enumerate(trace) if c.op == "integrate"]
         self.updates = make_chain_episodes(trace, chain_calls) if chain_calls > 0 else make_episodes(trace)
         self.n_supervised = 2 if chain_calls > 0 else 3
+        self._live: OrderedDict[int, tuple[list[int], np.ndarray]] = OrderedDict()
+
+
+def live_views(scene: _Scene, t: int) -> tuple[list[int], np.ndarray]:
+    """The paper's live GT views at time t (Eq. 1): every frame 0..t with a valid pose at t, and those (F, 4, 4) poses.
+
+    The poses are the stream's current estimates at t (``PoseStream.poses_at``), not the ones
+    the frames' bundles were integrated with; a frame lost at t, or without a usable GT frame
+    in the scene cache (``SceneCache.valid_indices``), is left out. Kept per (scene, t).
+    """
+    if scene.stream is None:
+        raise ConfigError("method.train.target=live: this training scene has no pose stream to read the poses at t from")
+    if t < 0:
+        raise ValueError("method.train.target=live: a call without its trace time t (Call.t)")
+    hit = scene._live.get(t)
+    if hit is not None:
+        scene._live.move_to_end(t)
+        return hit
+    n = t + 1 if scene.n_frames is None else min(t + 1, int(scene.n_frames))
+    poses = scene.stream.poses_at(t, n)
+    usable = getattr(scene.cache, "valid_indices", None)
+    usable = set(usable) if usable is not None else None
+    frames = [i for i in range(n) if pose_is_valid(poses[i]) and (usable is None or i in usable)]
+    out = (frames, poses[frames] if frames else np.zeros((0, 4, 4)))
+    scene._live[t] = out
+    if len(scene._live) > scene.live_cache_size:
+        scene._live.popitem(last=False)
+    return out
 
 
 def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth: float,
-                n_context: int = 0, exact_site_removal: bool = False) -> tuple[torch.Tensor, dict]:
+                n_context: int = 0, exact_site_removal: bool = False,
+                target: str = "integrated") -> tuple[torch.Tensor, dict]:
     """Run the calls from an empty scene; return the mean step loss and per-kind figures.
 
-    The first ``n_context`` calls only build the scene (no loss), the others are supervised.
+    The first ``n_context`` calls only build the scene (no loss), the others are supervised,
+    each against ``target`` (module docstring): ``integrated`` (the keyframes of the bundles
+    integrated now, at their integrated poses) or ``live`` (:func:`live_views` at the call's t).
     ``exact_site_removal``: key every call by its frames, as the method does at inference
     with ``method.exact_site_removal=true``, so a de-integration deletes the sites no
     remaining bundle produced before G+ sees the state.
     """
+    if target not in TRAIN_TARGETS:
+        raise ConfigError(f"method.train.target: expected {' | '.join(TRAIN_TARGETS)}, got {target!r}")
     state = model.new_state()
     integrated: dict[int, np.ndarray] = {}
     losses, figures = [], {"new": [], "deint": [], "reint": []}
@@ -185,8 +245,12 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
             kind = "deint"
             for i in call.frames:
                 integrated.pop(i, None)
-        gt_frames = [scene.cache.frame(i) for i in integrated]
-        gt_poses = np.stack([integrated[i] for i in integrated]) if integrated else np.zeros((0, 4, 4))
+        if target == "live":
+            live_frames, gt_poses = live_views(scene, call.t) if n >= n_context else ([], np.zeros((0, 4, 4)))
+            gt_frames = [scene.cache.frame(i) for i in live_frames]
+        else:
+            gt_frames = [scene.cache.frame(i) for i in integrated]
+            gt_poses = np.stack([integrated[i] for i in integrated]) if integrated else np.zeros((0, 4, 4))
 
         def gt(level: int, points: np.ndarray, _f=gt_frames, _p=gt_poses) -> np.ndarray:
             trunc = 3.0 * model.cfg.voxel_size * 2 ** (2 - level)
@@ -219,21 +283,29 @@ def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mappin
     trace = record_trace(stream, n, filter_cfg)
     if not trace:
         raise ConfigError(f"training scene {dict(cfg_node)}: the scheduler issued no bundle in {n} frames")
-    return _Scene(SceneCache(dataset, size), trace, chain_calls)
+    return _Scene(SceneCache(dataset, size), trace, chain_calls, stream=stream, n_frames=n)
 
 
-def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene], exact_site_removal: bool = False) -> dict:
-    """Mean step loss per kind (new / deint / reint) on fixed held-out episodes (2 per scene)."""
+def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene], exact_site_removal: bool = False,
+                      target: str = "integrated") -> dict:
+    """Mean step loss per kind (new / deint / reint) on fixed held-out episodes (2 per scene).
+
+    ``val_loss_*`` against ``target``; with ``target=live`` also ``val_integrated_loss_*``
+    against the integrated target, so runs trained with either target compare on one figure.
+    """
     rng = np.random.default_rng(0)
     figs: dict[str, list] = {}
+    prefixes = {target: "val_"} if target == "integrated" else {target: "val_", "integrated": "val_integrated_"}
     for scene in val_scenes:
         picks = [scene.updates[int(i)] for i in rng.permutation(len(scene.updates))[:2]]
         if not picks:
             picks = [[scene.trace[i] for i in scene.integrations[:2]]]
         for calls in picks:
-            _, f = run_episode(model, scene, calls, model.cfg.max_depth, exact_site_removal=exact_site_removal)
-            for key, v in f.items():
-                figs.setdefault("val_" + key, []).append(v)
+            for kind, prefix in prefixes.items():
+                _, f = run_episode(model, scene, calls, model.cfg.max_depth, exact_site_removal=exact_site_removal,
+                                   target=kind)
+                for key, v in f.items():
+                    figs.setdefault(prefix + key, []).append(v)
     return {k: float(np.mean(v)) for k, v in figs.items()}
 
 
@@ -272,6 +344,7 @@ class NeuralReconRecipe(TrainRecipe):
         tcfg = cfg.train
         self.model_cfg = network_config(cfg)
         self.exact = cfg.exact_site_removal
+        self.target = tcfg.target
         self.update_fraction = tcfg.update_fraction
         self.posestream = dict(tcfg.posestream)
         size = (self.model_cfg.image_height, self.model_cfg.image_width)
@@ -313,14 +386,15 @@ class NeuralReconRecipe(TrainRecipe):
 
     def loss(self, model: NeuralRecon, batch: tuple) -> tuple[torch.Tensor, dict]:
         s, calls, n_context = batch
-        return run_episode(model, self.scenes[s], calls, self.model_cfg.max_depth, n_context, self.exact)
+        return run_episode(model, self.scenes[s], calls, self.model_cfg.max_depth, n_context, self.exact,
+                           self.target)
 
     def validate(self, model: NeuralRecon) -> Optional[dict]:
-        return validate_episodes(model, self.val_scenes, self.exact) if self.val_scenes else None
+        return validate_episodes(model, self.val_scenes, self.exact, self.target) if self.val_scenes else None
 
     def meta(self) -> dict[str, Any]:
         return {"model": self.model_cfg.to_dict(), "posestream": self.posestream, "data": self.counts(),
-                "exact_site_removal": self.exact}
+                "exact_site_removal": self.exact, "train_target": self.target}
 
     def recalibrate(self, model: NeuralRecon, n_batches: int, rng: np.random.Generator) -> int:
         """BatchNorm statistics from ``n_batches`` training fragments: one or two integrations from an empty scene.
