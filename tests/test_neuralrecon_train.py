@@ -9,7 +9,8 @@ import torch
 from livepose.core.errors import ConfigError
 from livepose.core.posestream.stream import PoseStream
 from livepose.core.training.data import TrainFrame
-from livepose.plugins.neuralrecon.train import Call, _Scene, make_episodes, record_trace, run_episode
+from livepose.plugins.neuralrecon.geometry import fuse_tsdf_at
+from livepose.plugins.neuralrecon.train import Call, _Scene, live_views, make_episodes, record_trace, run_episode
 
 
 def _moving_poses(n: int, step: float = 0.2) -> np.ndarray:
@@ -241,3 +242,160 @@ def test_livepose_train_tiny_run_with_exact_site_removal_writes_loadable_weights
     assert all(v.dtype == torch.float16 for v in blob["state_dict"].values() if v.is_floating_point())
     history = (tmp_path / "run" / "history.jsonl").read_text()
     assert '"bn_recalibration_batches": 24' in history  # the recipe's default: optim.bn_recalibration_batches=null
+
+
+# ---------------------------------------------------------------- method.train.target: integrated | live
+
+class _DepthPerFrame:
+    """Frames of cameras looking along +z at a wall whose distance depends on the frame (1 m + 0.1 m x index)."""
+
+    valid_indices = list(range(100))
+
+    def frame(self, index: int) -> TrainFrame:
+        k = np.array([[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]])
+        depth = np.full((8, 8), 1.0 + 0.1 * index, np.float32)
+        return TrainFrame(np.zeros((8, 8, 3), np.uint8), depth, k, np.eye(4), index)
+
+
+class _GridRecorder(_Recorder):
+    """Records the finest level's target on a line of points along the optical axes (x 0..1.4 m, z 0.5..2.5 m)."""
+
+    POINTS = np.stack(np.meshgrid(np.linspace(0.0, 1.4, 8), [0.0, 0.5], np.linspace(0.5, 2.5, 41),
+                                  indexing="ij"), -1).reshape(-1, 3)
+
+    def process_fragment(self, state, images, ks, poses, mode, gt=None, key=None):
+        self.gts.append((mode, None if gt is None else gt(2, self.POINTS)))
+
+        class R:
+            loss = torch.tensor(1.0, requires_grad=True)
+
+        return R()
+
+
+def _stream(n: int, moves: dict | None = None, still: tuple = ()) -> PoseStream:
+    """Frame f's estimate at t = f (0.2 m apart in x; frames in ``still`` at their predecessor's place); ``moves``
+    {t: {frame: dy}}: at t, those frames are shifted by dy in y."""
+    poses = _moving_poses(n)
+    for f in still:
+        poses[f] = poses[f - 1]
+    issued, frame, est = list(range(n)), list(range(n)), list(poses)
+    for t, shifted in (moves or {}).items():
+        for f, dy in shifted.items():
+            p = poses[f].copy()
+            p[1, 3] += dy
+            issued.append(t)
+            frame.append(f)
+            est.append(p)
+    order = np.argsort(np.array(issued), kind="stable")
+    return PoseStream(np.array(issued)[order], np.array(frame)[order], np.stack(est)[order])
+
+
+def _targets(stream: PoseStream, n: int, episode=None) -> tuple[list, list, list]:
+    """The trace, and the targets every step of ``episode(trace)`` (default: the trace itself) got, per target."""
+    trace = record_trace(stream, n, {"bundle_size": 2, "update_threshold_m": 0.45})
+    calls = trace if episode is None else episode(trace)
+    out = []
+    for target in ("integrated", "live"):
+        rec = _GridRecorder()
+        run_episode(rec, _Scene(_DepthPerFrame(), trace, stream=stream, n_frames=n), calls, 3.0, target=target)
+        out.append([g for _, g in rec.gts])
+    return trace, out[0], out[1]
+
+
+def test_trace_calls_carry_the_time_step_the_scheduler_made_them_at():
+    trace = record_trace(_stream_with_correction(), 8, {"bundle_size": 2, "update_threshold_m": 0.45})
+    assert [(c.op, c.frames, c.t) for c in trace] == [
+        ("integrate", (0, 1), 1), ("integrate", (2, 3), 3), ("integrate", (4, 5), 5),
+        ("deintegrate", (0, 1), 6), ("integrate", (0, 1), 6), ("integrate", (6, 7), 7)]
+    episode = make_episodes(trace)[0]
+    assert [c.t for c in episode[1:]] == [1, 6, 6]  # the target's integration keeps its own time
+
+
+def test_the_live_target_equals_the_integrated_one_with_static_poses_and_every_frame_a_keyframe():
+    trace, integrated, live = _targets(_stream(8), 8)
+    assert [c.t for c in trace] == [1, 3, 5, 7]  # each call holds every frame up to its t
+    assert any(np.any(g < 1) for g in live)  # the target sees the walls
+    for a, b in zip(integrated, live):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+
+
+def test_a_frame_that_is_no_keyframe_is_in_the_live_target_only():
+    stream = _stream(8, still=(2,))  # frame 2 does not move from frame 1: no keyframe
+    trace, integrated, live = _targets(stream, 8)
+    assert all(2 not in c.frames for c in trace)
+    scene = _Scene(_DepthPerFrame(), trace, stream=stream, n_frames=8)
+    assert live_views(scene, trace[1].t)[0] == list(range(trace[1].t + 1))
+    np.testing.assert_allclose(integrated[0], live[0], atol=1e-6)  # before frame 2 arrives
+    assert not np.allclose(integrated[1], live[1], atol=1e-3)  # frame 2's wall (1.2 m) is in the live one only
+
+
+def test_after_a_correction_the_live_target_holds_every_frame_at_its_current_pose_the_integrated_one_does_not():
+    stream = _stream(8, moves={4: {1: 0.3}, 6: {0: 0.5, 1: 0.5}})  # frame 1 moves at t 4 (under the threshold)
+    # the update episode: context (2, 3), the stale (0, 1), G- on (0, 1), G+ on (0, 1) at its poses at t = 6
+    trace, integrated, live = _targets(stream, 8, episode=lambda tr: make_episodes(tr)[0])
+    episode = make_episodes(trace)[0]
+    assert [(c.op, c.frames, c.t) for c in episode] == [
+        ("integrate", (4, 5), 5), ("integrate", (0, 1), 1), ("deintegrate", (0, 1), 6), ("integrate", (0, 1), 6)]
+    cache = _DepthPerFrame()
+
+    def fused(frames, poses):
+        return fuse_tsdf_at(_GridRecorder.POINTS, [cache.frame(i).depth for i in frames],
+                            [cache.frame(i).intrinsics for i in frames], np.asarray(poses), 3.0 * 0.1, 3.0)
+
+    now = stream.poses_at(6, 7)
+    # G- and G+ (both at t 6): all frames 0..6 at their poses at t 6, the de-integrated bundle's included
+    np.testing.assert_allclose(live[2], fused(range(7), now), atol=1e-6)
+    np.testing.assert_allclose(live[3], live[2])
+    # the integrated target after G-: only the context bundle; after G+: (4, 5) and (0, 1) at the corrected poses
+    np.testing.assert_allclose(integrated[2], fused((4, 5), episode[0].poses), atol=1e-6)
+    assert not np.allclose(integrated[2], live[2], atol=1e-3)
+    # the context call at t 5: frame 1 moved at t 4, after its integration at t 1; the live target follows it
+    np.testing.assert_allclose(live[0], fused(range(6), stream.poses_at(5, 6)), atol=1e-6)
+    assert not np.allclose(fused(range(6), stream.poses_at(5, 6)), fused(range(6), stream.poses_at(3, 6)), atol=1e-3)
+
+
+def test_a_live_stride_keeps_the_evaluations_frames_and_frame_t():
+    stream = _stream(12, moves={10: {1: 0.5}})
+    trace = record_trace(stream, 12, {"bundle_size": 2, "update_threshold_m": 0.45})
+    every, strided = (_Scene(_DepthPerFrame(), trace, stream=stream, n_frames=12, live_stride=s) for s in (1, 4))
+    assert live_views(every, 10)[0] == list(range(11))
+    frames, poses = live_views(strided, 10)
+    assert frames == [0, 4, 8, 10]
+    np.testing.assert_array_equal(poses, stream.poses_at(10, 11)[[0, 4, 8, 10]])
+
+
+def test_fuse_tsdf_at_culls_only_views_that_see_none_of_the_points():
+    """The frustum cull skips work, never a contribution: the same values as fusing every view point by point."""
+    rng = np.random.default_rng(0)
+    cache = _DepthPerFrame()
+    pts = rng.uniform([-3, -3, -1], [3, 3, 4], (400, 3))
+    poses = np.repeat(np.eye(4)[None], 12, 0)
+    poses[:, :3, 3] = rng.uniform(-2, 2, (12, 3))
+    frames = [cache.frame(i) for i in range(12)]
+    together = fuse_tsdf_at(pts, [f.depth for f in frames], [f.intrinsics for f in frames], poses, 0.3, 3.0)
+    one_by_one = np.array([fuse_tsdf_at(p[None], [f.depth for f in frames], [f.intrinsics for f in frames], poses,
+                                        0.3, 3.0)[0] for p in pts])
+    np.testing.assert_array_equal(together, one_by_one)
+    assert np.any(together < 1)
+
+
+def test_a_bad_train_target_is_named_before_any_data_is_loaded():
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+
+    cfg = compose("train", ["method=neuralrecon", "method.train.target=paper", "data.train_scenes=[{name:nowhere}]"])
+    with pytest.raises(ConfigError, match=r"method.train.target: expected integrated \| live, got 'paper'"):
+        train_method(get_method("neuralrecon"), cfg)
+    cfg = compose("train", ["method=neuralrecon", "method.train.live_stride=0", "data.train_scenes=[{name:nowhere}]"])
+    with pytest.raises(ConfigError, match="method.train.live_stride: expected an integer >= 1, got 0"):
+        train_method(get_method("neuralrecon"), cfg)
+
+
+def test_the_recipe_with_the_live_target_passes_the_core_check():
+    from livepose.testing import check_recipe
+
+    report = check_recipe("neuralrecon", [f"method.train.model={TINY}", "method.train.update_fraction=1.0",
+                                          "method.train.target=live", "optim.bn_recalibration_batches=2"],
+                          run_overrides=["method.threads=1"])
+    assert len(report.passed) == 3, report.passed

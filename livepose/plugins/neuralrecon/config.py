@@ -124,6 +124,9 @@ class NeuralReconTrainConfig:
                                         "the GT depths of the keyframes of the bundles integrated now, at their "
                                         "integrated poses | live = the paper's Eq. 1: every frame up to t at the "
                                         "pose the stream holds for it at t")
+    live_stride: int = setting(1, "target=live: fuse frames 0, s, 2s, ... and t (the evaluation's eval.stride "
+                                  "rule); 1 = every frame (the paper); s > 1 is a departure (docs/neuralrecon.md)",
+                               ge=1)
     init: Optional[str] = setting(None, "start from these weights (a final.pt of livepose train)")
     model: TrainNetwork = _node(TrainNetwork, "the network trained (NeuralReconConfig fields)")
 

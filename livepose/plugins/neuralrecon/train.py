@@ -178,11 +178,12 @@ class _Scene:
     live_cache_size = 8
 
     def __init__(self, cache: Any, trace: list[Call], chain_calls: int = 0, stream: Any = None,
-                 n_frames: Optional[int] = None) -> None:
+                 n_frames: Optional[int] = None, live_stride: int = 1) -> None:
         self.cache = cache
         self.trace = trace
         self.stream = stream
         self.n_frames = n_frames
+        self.live_stride = int(live_stride)
         self.integrations = [i for i, c in enumerate(trace) if c.op == "integrate"]
         self.updates = make_chain_episodes(trace, chain_calls) if chain_calls > 0 else make_episodes(trace)
         self.n_supervised = 2 if chain_calls > 0 else 3
@@ -194,8 +195,12 @@ def live_views(scene: _Scene, t: int) -> tuple[list[int], np.ndarray]:
 
     The poses are the stream's current estimates at t (``PoseStream.poses_at``), not the ones
     the frames' bundles were integrated with; a frame lost at t, or without a usable GT frame
-    in the scene cache (``SceneCache.valid_indices``), is left out. Kept per (scene, t).
+    in the scene cache (``SceneCache.valid_indices``), is left out. ``scene.live_stride`` > 1
+    keeps frames 0, s, 2s, ... and t only (the evaluation's ``selected_frames``, a departure:
+    docs/neuralrecon.md). Kept per (scene, t).
     """
+    from livepose.core.evaluation.live_gt import selected_frames
+
     if scene.stream is None:
         raise ConfigError("method.train.target=live: this training scene has no pose stream to read the poses at t from")
     if t < 0:
@@ -208,7 +213,8 @@ def live_views(scene: _Scene, t: int) -> tuple[list[int], np.ndarray]:
     poses = scene.stream.poses_at(t, n)
     usable = getattr(scene.cache, "valid_indices", None)
     usable = set(usable) if usable is not None else None
-    frames = [i for i in range(n) if pose_is_valid(poses[i]) and (usable is None or i in usable)]
+    frames = [int(i) for i in selected_frames(n - 1, scene.live_stride)
+              if pose_is_valid(poses[i]) and (usable is None or i in usable)]
     out = (frames, poses[frames] if frames else np.zeros((0, 4, 4)))
     scene._live[t] = out
     if len(scene._live) > scene.live_cache_size:
@@ -272,7 +278,7 @@ def run_episode(model: NeuralRecon, scene: _Scene, calls: list[Call], max_depth:
 
 
 def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mapping[str, Any], filter_cfg: Any,
-          max_frames: Optional[int], chain_calls: int = 0) -> _Scene:
+          max_frames: Optional[int], chain_calls: int = 0, live_stride: int = 1) -> _Scene:
     from livepose.core.datasets import open_dataset
     from livepose.core.plugins import get_posestream
     from livepose.core.training.data import SceneCache
@@ -283,7 +289,7 @@ def _open(cfg_node: Mapping[str, Any], size: tuple[int, int], posestream: Mappin
     trace = record_trace(stream, n, filter_cfg)
     if not trace:
         raise ConfigError(f"training scene {dict(cfg_node)}: the scheduler issued no bundle in {n} frames")
-    return _Scene(SceneCache(dataset, size), trace, chain_calls, stream=stream, n_frames=n)
+    return _Scene(SceneCache(dataset, size), trace, chain_calls, stream=stream, n_frames=n, live_stride=live_stride)
 
 
 def validate_episodes(model: NeuralRecon, val_scenes: list[_Scene], exact_site_removal: bool = False,
@@ -351,10 +357,11 @@ class NeuralReconRecipe(TrainRecipe):
         # read first: a missing or malformed file is named before any scene is prepared
         init = load_final_weights(tcfg.init) if tcfg.init else None
         t0 = time.monotonic()
-        self.scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("max_frames"), tcfg.chain_calls)
-                       for c in scene_configs(ctx.data.get("train_scenes"))]
-        self.val_scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("val_max_frames"))
-                           for c in scene_configs(ctx.data.get("val_scenes"))]
+        self.live_stride = tcfg.live_stride
+        self.scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("max_frames"), tcfg.chain_calls,
+                             tcfg.live_stride) for c in scene_configs(ctx.data.get("train_scenes"))]
+        self.val_scenes = [_open(c, size, self.posestream, tcfg.filter, ctx.data.get("val_max_frames"),
+                                 live_stride=tcfg.live_stride) for c in scene_configs(ctx.data.get("val_scenes"))]
         if not self.scenes:
             raise ConfigError("train.data.train_scenes: neuralrecon needs at least one training scene")
         self.prep_seconds = time.monotonic() - t0
@@ -394,7 +401,8 @@ class NeuralReconRecipe(TrainRecipe):
 
     def meta(self) -> dict[str, Any]:
         return {"model": self.model_cfg.to_dict(), "posestream": self.posestream, "data": self.counts(),
-                "exact_site_removal": self.exact, "train_target": self.target}
+                "exact_site_removal": self.exact, "train_target": self.target,
+                "live_stride": self.live_stride}
 
     def recalibrate(self, model: NeuralRecon, n_batches: int, rng: np.random.Generator) -> int:
         """BatchNorm statistics from ``n_batches`` training fragments: one or two integrations from an empty scene.
