@@ -25,7 +25,8 @@ truncation of 3 voxels per level) at the query voxels:
   and keeps a bundle's integrated poses after the stream moved them.
 - ``live``: the paper's Eq. 1 (:func:`live_views`): the GT depth of every frame of the stream
   up to the call's time t, each at the pose the stream holds for it at t
-  (``PoseStream.poses_at``); frames lost at t are left out.
+  (``PoseStream.poses_at``); frames lost at t are left out. ``method.train.live_stride`` s > 1
+  keeps frames 0, s, 2s, ... and t only (a departure, for the cost of decoding every frame).
 
 The hidden state passed between steps is detached (truncated back-propagation, one step deep).
 """
