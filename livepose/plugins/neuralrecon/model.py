@@ -303,8 +303,8 @@ class NeuralRecon(nn.Module):
             poses: (V, 4, 4) camera-to-world (metres, OpenCV axes); for ``deintegrate``
                 the stale poses the bundle was integrated with.
             mode: ``"integrate"`` or ``"deintegrate"``.
-            gt: training only: ``gt(level, world_points (N, 3)) -> tsdf (N,)`` the live
-                ground truth after this step; the result then carries the loss.
+            gt: training only: ``gt(level, world_points (N, 3)) -> tsdf (N,)`` the training
+                target after this step (``method.train.target``); the result then carries the loss.
             key: site bookkeeping (e.g. the bundle id). ``integrate`` with a key records the
                 sites this pass produced at every level (the dense coarse grid of its FBV,
                 then the children of its occupied voxels) and counts them per site. A
@@ -390,7 +390,7 @@ class NeuralRecon(nn.Module):
             occ = net.occ_preds[i](h_new)[:, 0]
             entry = {"coords": sites, "tsdf": tsdf, "occ": occ, "n_sites": int(sites.shape[0])}
             if gt is not None:
-                world = sites.double().cpu().numpy() * level_voxel  # the live GT is numpy, on the CPU
+                world = sites.double().cpu().numpy() * level_voxel  # the training target is numpy, on the CPU
                 tsdf_gt = torch.from_numpy(np.asarray(gt(i, world), dtype=np.float32)).to(dev)
                 occ_l, tsdf_l = level_loss(tsdf, occ, tsdf_gt, cfg.pos_weight)
                 entry.update(occ_loss=float(occ_l.detach()), tsdf_loss=float(tsdf_l.detach()), tsdf_gt=tsdf_gt)
