@@ -1,9 +1,8 @@
 """The `neuralrecon` method plugin: NeuralRecon with a learned de-integration GRU (G-).
 
 F+ fuses each bundle (fragment) into a persistent sparse hidden state with the GRU G+;
-F- is a second GRU, G-, trained with a time-dependent ground truth (method.train.target) to remove
-a stale bundle's
-contribution (the livepose paper, Sec. 4.4). See docs/neuralrecon.md.
+F- is a second GRU, G-, trained with a time-dependent ground truth (method.train.target) to
+remove a stale bundle's contribution (the livepose paper, Sec. 4.4). See docs/neuralrecon.md.
 """
 
 from livepose import MethodSpec, hookimpl
