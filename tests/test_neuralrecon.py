@@ -435,17 +435,35 @@ def test_a_built_config_takes_the_same_overrides_as_before():
     assert parts.info["weights"] == "untrained"
 
 
-def test_the_shipped_weights_load_and_score_on_a_synthetic_room(tmp_path):
-    """The shipped checkpoint through the typed config, scored by the runner: 36 frames of the default room
-    at 160x120 (two bundles) give F = 0.289 (measured 2026-12-23, identical before the typed config), where
-    untrained weights predict no surface at all (F = 0)."""
+def test_the_named_weights_are_the_shipped_files_of_their_training_target():
+    """default = fine-tuned with the live target (its meta says so); integrated = the previous default; static."""
+    from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
+    from livepose.plugins.neuralrecon.method import DEFAULT_WEIGHTS, INTEGRATED_WEIGHTS, STATIC_WEIGHTS, weights_path
+
+    named = {w: weights_path(NeuralReconMethodConfig(weights=w)) for w in ("default", "integrated", "static")}
+    assert named == {"default": DEFAULT_WEIGHTS, "integrated": INTEGRATED_WEIGHTS, "static": STATIC_WEIGHTS}
+    assert weights_path(NeuralReconMethodConfig(weights=None)) == DEFAULT_WEIGHTS
+    meta = {w: torch.load(p, weights_only=True)["meta"] for w, p in named.items()}
+    assert meta["default"]["train_target"] == "live" and meta["default"]["live_stride"] == 4
+    assert "train_target" not in meta["integrated"]  # trained before the option, with today's target=integrated
+    blobs = {w: torch.load(p, weights_only=True)["state_dict"] for w, p in named.items()}
+    assert not torch.equal(blobs["default"]["backbone2d.conv0.0.weight"], blobs["integrated"]["backbone2d.conv0.0.weight"])
+
+
+@pytest.mark.parametrize("weights, fscore", [("default", 0.242), ("integrated", 0.289)])
+def test_the_shipped_weights_load_and_score_on_a_synthetic_room(tmp_path, weights, fscore):
+    """The shipped checkpoints through the typed config, scored by the runner: 36 frames of the default room
+    at 160x120 (two bundles) give F = 0.242 with the default (live-target) weights and 0.289 with the previous
+    default, ``weights=integrated`` (measured 2026-12-23; 0.289 also before the typed config), where untrained
+    weights predict no surface at all (F = 0)."""
     from livepose.core.config import compose
     from livepose.core.runner import run_online
 
     base = ["method=neuralrecon", "method.threads=1", "threads=1", "dataset.n_frames=120", "dataset.height=120",
-            "dataset.width=160", "max_frames=36", "eval.stride=4", "save_meshes=false", "warmup=false"]
+            "dataset.width=160", "max_frames=36", "eval.stride=4", "save_meshes=false", "warmup=false",
+            f"method.weights={weights}"]
     metrics = run_online(compose("run", base), tmp_path / "shipped")
-    assert 0.25 < metrics["fscore"] < 0.35, metrics["fscore"]
+    assert metrics["fscore"] == pytest.approx(fscore, abs=0.03), metrics["fscore"]
 
 
 def config_reference_table() -> str:

@@ -140,8 +140,10 @@ class NeuralReconMethodConfig:
     """NeuralRecon (Sun et al. 2021) with the learned de-integration GRU G- (livepose paper, Sec. 4.4)."""
 
     weights: Optional[str] = setting("default", "a livepose weights file (final.pt of livepose train); default "
-                                                "(or null) = the shipped small CPU model; static = the shipped model "
-                                                "trained on static poses only (Table 2 row c)")
+                                                "(or null) = the shipped small CPU model (fine-tuned with "
+                                                "train.target=live); integrated = the previous default (trained with "
+                                                "train.target=integrated); static = the shipped model trained on "
+                                                "static poses only (Table 2 row c)")
     untrained: bool = setting(False, "true: random weights (tests only)")
     threads: Optional[int] = setting(None, "torch threads at inference; null = leave as is", ge=1)
     device: str = setting("cpu", "torch device of the networks: cpu | cuda | cuda:N (default: the run's device)")

@@ -22,9 +22,12 @@ from livepose.plugins.neuralrecon.config import NeuralReconMethodConfig
 from livepose.plugins.neuralrecon.model import NeuralRecon, NeuralReconConfig, SceneState, extract_mesh
 
 __all__ = ["NeuralReconScene", "NeuralReconIntegrator", "NeuralReconDeintegrator", "build", "load_model",
-           "DEFAULT_WEIGHTS", "weights_path"]
+           "DEFAULT_WEIGHTS", "INTEGRATED_WEIGHTS", "STATIC_WEIGHTS", "weights_path"]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_small.pt"
+#: the shipped model (``weights=default``): fine-tuned with the paper's live target (``method.train.target=live``)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_live.pt"
+#: the previous default (``weights=integrated``): trained with ``method.train.target=integrated`` (docs/neuralrecon.md)
+INTEGRATED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_integrated.pt"
 #: the shipped model trained on static poses only (``weights=static``; Table 2 row c, docs/neuralrecon.md)
 STATIC_WEIGHTS = Path(__file__).resolve().parent / "weights" / "neuralrecon_livepose_static.pt"
 
@@ -154,13 +157,15 @@ def load_model(weights: Optional[str | Path], overrides: Optional[Mapping[str, A
 
 
 def weights_path(cfg: NeuralReconMethodConfig) -> Optional[Path]:
-    """The weights file ``cfg`` names: the shipped one for ``default`` (or null) / ``static``; None = untrained."""
+    """The weights file ``cfg`` names: the shipped one for ``default`` (or null) / ``integrated`` / ``static``; None = untrained."""
     if cfg.untrained:
         return None
     if cfg.weights in ("default", "", None):
         return DEFAULT_WEIGHTS
     if cfg.weights == "static":
         return STATIC_WEIGHTS
+    if cfg.weights == "integrated":
+        return INTEGRATED_WEIGHTS
     return Path(cfg.weights)
 
 
