@@ -34,9 +34,9 @@ The hidden state passed between steps is detached (truncated back-propagation, o
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from collections import OrderedDict
 from typing import Any, Mapping, Optional
 
 import numpy as np
