@@ -249,3 +249,22 @@ def test_every_learned_plugin_resolves_its_folder_through_the_core():
         # a recipe's folder is run_recipe's own; a train(cfg) of its own must ask the core
         assert get_method(name).recipe is not None or "training_out_dir(cfg" in src, module.__name__
         assert "outputs/train" not in src, module.__name__
+
+
+@pytest.mark.parametrize("method, key, value", [("neuralrecon", "stride", "2"), ("atlas", "cache_mb", "100")])
+def test_a_data_key_the_recipe_does_not_read_is_refused_before_anything_loads(tmp_path, method, key, value):
+    """data.stride did nothing for neuralrecon (its scenes are replayed frame by frame through the
+    scheduler), data.cache_mb nothing for atlas (it keeps every scene): a setting that silently does
+    nothing is an error naming it; the default value and the methods that read the key are fine."""
+    from livepose.core.commands.train import train_method
+    from livepose.core.config import compose
+    from livepose.core.plugins import get_method
+    from livepose.core.training.recipe import DATA_DEFAULTS
+
+    cfg = compose("train", [f"method={method}", f"data.{key}={value}", f"out_dir={tmp_path / 'run'}"])
+    with pytest.raises(ConfigError, match=rf"data\.{key}={value}.*training recipe does not use it"):
+        train_method(get_method(method), cfg)
+    assert not (tmp_path / "run").exists()  # refused before the run folder was made
+    recipe = get_method(method).recipe()
+    assert set(recipe.ignored_data_keys) <= set(DATA_DEFAULTS)
+    assert key not in get_method("deepvideomvs").recipe().ignored_data_keys  # it reads both

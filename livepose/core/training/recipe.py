@@ -54,6 +54,8 @@ __all__ = ["TrainRecipe", "TrainContext", "run_recipe", "export_weights", "load_
 
 #: what :attr:`TrainRecipe.export_dtype` may be: float16 halves a shipped file (loading casts back)
 EXPORT_DTYPES = ("float32", "float16")
+#: the defaults of the ``data`` keys a recipe may declare it ignores (configs/train.yaml)
+DATA_DEFAULTS: dict[str, Any] = {"stride": 1, "cache_mb": None, "max_frames": None}
 
 
 @dataclass
@@ -90,11 +92,15 @@ class TrainRecipe(abc.ABC):
         devices: the device types the recipe's code runs on (``("cpu", "cuda")`` once its
             loss and validation create their tensors on the model's device); ``device=cuda``
             for a recipe without ``"cuda"`` is refused, naming the method, never run half on the CPU.
+        ignored_data_keys: ``data.*`` keys of configs/train.yaml the recipe does not read,
+            each with the reason; a value other than the default is refused before anything
+            is loaded (a setting that silently does nothing would mislead).
     """
 
     export_dtype: Literal["float32", "float16"] = "float32"
     bn_recalibration_batches: int = 0
     devices: tuple[str, ...] = ("cpu",)
+    ignored_data_keys: Mapping[str, str] = {}
 
     @abc.abstractmethod
     def setup(self, ctx: TrainContext) -> torch.nn.Module:
@@ -167,6 +173,11 @@ def run_recipe(recipe: TrainRecipe, cfg: Any, method_config: Any, method: str) -
 
     if recipe.export_dtype not in EXPORT_DTYPES:
         raise ConfigError(f"method {method}: TrainRecipe.export_dtype must be one of {EXPORT_DTYPES}, got {recipe.export_dtype!r}")
+    for key, why in recipe.ignored_data_keys.items():
+        value, default = get(cfg, f"data.{key}", None), DATA_DEFAULTS.get(key)
+        if value != default:
+            raise ConfigError(f"data.{key}={value!r}: method {method}'s training recipe does not use it ({why}); "
+                              f"leave it at {'null' if default is None else default!r}")
     cfg = expand_splits(cfg)  # data.train_split / val_split: every scene of a split file, as scene nodes
     fit_cfg = FitConfig.from_mapping(_optim_settings(cfg, recipe))
     device = resolve_device(get(cfg, "device", "cpu"), "device")

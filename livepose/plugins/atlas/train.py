@@ -268,6 +268,8 @@ class AtlasRecipe(TrainRecipe):
     #: and the loss run on the model's device; the GT grids and the voxel/pixel indices are built
     #: on the CPU and moved per sample (:func:`sample_loss`)
     devices = ("cpu", "cuda")
+    ignored_data_keys = {"cache_mb": "every scene's images and dense ground truth are prepared once and kept "
+                                     "(docs/training_at_scale.md)"}
 
     def setup(self, ctx: TrainContext) -> AtlasNet:
         method = ctx.method

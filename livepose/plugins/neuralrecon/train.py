@@ -338,6 +338,8 @@ class NeuralReconRecipe(TrainRecipe):
     #: its running statistics are still near their initial values and eval mode predicted
     #: no occupancy at all (every logit < 0) until they were re-estimated on 24 fragments
     bn_recalibration_batches = 24
+    ignored_data_keys = {"stride": "each training scene is replayed frame by frame through the online scheduler, "
+                                   "which picks the keyframes; data.max_frames shortens a scene"}
 
     def setup(self, ctx: TrainContext) -> NeuralRecon:
         from livepose.core.config import get
