@@ -148,6 +148,48 @@ def carved_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, max
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _voxel_term(d, z, trunc, inv_trunc, max_depth):
+    """(valid, quantised distance) of one depth reading d for a voxel at depth z (the rule of :func:`update_blocks`)."""
+    if not (d > 0.0) or d > max_depth:
+        return False, np.int32(0)
+    diff = d - z
+    if diff < -trunc:
+        return False, np.int32(0)
+    dist = diff * inv_trunc
+    if dist > 1.0:
+        dist = 1.0
+    return True, np.int32(np.floor(dist * DIST_SCALE + 0.5))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _voxel_pixel(P, cu, cv, cz, Z, H, W):
+    """(seen, z, px, py): the voxel centre at height Z of a column whose z-constant parts of the
+    projection ``P`` (3, 4) are cu, cv, cz, projected and rounded to the nearest pixel of an
+    H x W image; seen is False when it is behind the camera or outside the image."""
+    z = cz + P[2, 2] * Z
+    if z <= 0.0:
+        return False, z, np.int64(0), np.int64(0)
+    inv_z = 1.0 / z
+    u = (cu + P[0, 2] * Z) * inv_z + 0.5
+    if not (u >= 0.0 and u < W):
+        return False, z, np.int64(0), np.int64(0)
+    v = (cv + P[1, 2] * Z) * inv_z + 0.5
+    if not (v >= 0.0 and v < H):
+        return False, z, np.int64(0), np.int64(0)
+    return True, z, np.int64(u), np.int64(v)  # u, v >= 0: truncation is floor
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _observed_count(weight_sum, s):
+    """Voxels of block slot ``s`` with a positive weight."""
+    alive = 0
+    for idx in range(weight_sum.shape[1]):
+        if weight_sum[s, idx] > 0:
+            alive += 1
+    return alive
+
+
 @njit(cache=True, nogil=True)
 def update_blocks(
     stats,
@@ -206,28 +248,12 @@ def update_blocks(
                 row = (lx * B + ly) * B
                 for lz in range(B):
                     Z = (oz + lz) * voxel_size
-                    z = cz + P[2, 2] * Z
-                    if z <= 0.0:
+                    seen, z, px, py = _voxel_pixel(P, cu, cv, cz, Z, H, W)
+                    if not seen:
                         continue
-                    inv_z = 1.0 / z
-                    u = (cu + P[0, 2] * Z) * inv_z + 0.5
-                    if not (u >= 0.0 and u < W):
+                    ok, dq = _voxel_term(depth[py, px], z, trunc, inv_trunc, max_depth)
+                    if not ok:
                         continue
-                    v = (cv + P[1, 2] * Z) * inv_z + 0.5
-                    if not (v >= 0.0 and v < H):
-                        continue
-                    px = np.int64(u)  # u >= 0: truncation is floor
-                    py = np.int64(v)
-                    d = depth[py, px]
-                    if not (d > 0.0) or d > max_depth:
-                        continue
-                    diff = d - z
-                    if diff < -trunc:
-                        continue
-                    dist = diff * inv_trunc
-                    if dist > 1.0:
-                        dist = 1.0
-                    dq = np.int32(np.floor(dist * DIST_SCALE + 0.5))
                     idx = row + lz
                     tsdf_sum[s, idx] += wq32 * dq
                     w_new = weight_sum[s, idx] + wq32
@@ -241,10 +267,7 @@ def update_blocks(
                         color_sum[s, idx, 1] += wq32 * np.int32(color[py, px, 1])
                         color_sum[s, idx, 2] += wq32 * np.int32(color[py, px, 2])
                     updated += 1
-        alive = 0
-        for idx in range(B * B * B):
-            if weight_sum[s, idx] > 0:
-                alive += 1
+        alive = _observed_count(weight_sum, s)
         stats[j, 0] = updated
         stats[j, 1] = negative
         stats[j, 2] = alive
@@ -355,20 +378,6 @@ def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size
     return tsdf, mask, crossing
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _voxel_term(d, z, trunc, inv_trunc, max_depth):
-    """(valid, quantised distance) of one depth reading d for a voxel at depth z (the rule of :func:`update_blocks`)."""
-    if not (d > 0.0) or d > max_depth:
-        return False, np.int32(0)
-    diff = d - z
-    if diff < -trunc:
-        return False, np.int32(0)
-    dist = diff * inv_trunc
-    if dist > 1.0:
-        dist = 1.0
-    return True, np.int32(np.floor(dist * DIST_SCALE + 0.5))
-
-
 @njit(cache=True, nogil=True)
 def replace_blocks(
     stats,
@@ -470,18 +479,9 @@ def replace_blocks(
                 row = (lx * B + ly) * B
                 for lz in range(B):
                     Z = (oz + lz) * voxel_size
-                    z = cz + P[2, 2] * Z
-                    if z <= 0.0:
+                    seen, z, px, py = _voxel_pixel(P, cu, cv, cz, Z, H, W)
+                    if not seen:
                         continue
-                    inv_z = 1.0 / z
-                    u = (cu + P[0, 2] * Z) * inv_z + 0.5
-                    if not (u >= 0.0 and u < W):
-                        continue
-                    v = (cv + P[1, 2] * Z) * inv_z + 0.5
-                    if not (v >= 0.0 and v < H):
-                        continue
-                    px = np.int64(u)
-                    py = np.int64(v)
                     d_old = depth_old[py, px]
                     d_new = depth_new[py, px]
                     if use_old and use_new and d_old == d_new:
@@ -520,10 +520,7 @@ def replace_blocks(
                             if ok_old:
                                 color_sum[s, idx, ch] -= wq32 * np.int32(color_old[py, px, ch])
                     updated += 1
-        alive = 0
-        for idx in range(B * B * B):
-            if weight_sum[s, idx] > 0:
-                alive += 1
+        alive = _observed_count(weight_sum, s)
         stats[j, 0] = updated
         stats[j, 1] = negative
         stats[j, 2] = alive

@@ -250,6 +250,21 @@ class TSDFVolume:
         keys, self._dirty_keys = self._dirty_keys, []
         return np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
 
+    def _allocate(self, keys: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Give the blocks ``keys`` whose ``slots`` entry is -1 a free slot (``slots`` is filled in);
+        returns their positions in ``keys``."""
+        new = np.flatnonzero(slots < 0)
+        if new.size:
+            if new.size > len(self._free):
+                self._grow(new.size - len(self._free))
+            free = self._free
+            new_slots = np.array([free.pop() for _ in range(new.size)], dtype=np.int64)
+            slots[new] = new_slots
+            self._coords[new_slots] = K_.unpack_keys(keys[new])
+            for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
+                self._index[key] = slot
+        return new
+
     def _release(self, keys: list[int], slots: np.ndarray) -> None:
         """Forget blocks (their sums are already all zero)."""
         for key, slot in zip(keys, slots.tolist()):
@@ -352,16 +367,7 @@ class TSDFVolume:
         key_list = keys.tolist()
         index = self._index
         slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        new = np.flatnonzero(slots < 0)
-        if new.size:
-            if new.size > len(self._free):
-                self._grow(new.size - len(self._free))
-            free = self._free
-            new_slots = np.array([free.pop() for _ in range(new.size)], dtype=np.int64)
-            slots[new] = new_slots
-            self._coords[new_slots] = K_.unpack_keys(keys[new])
-            for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
-                index[key] = slot
+        new = self._allocate(keys, slots)
         stats = self._run(slots, d, k, p, c, wq)
         if stats[:, 3].any():
             self._run(slots, d, k, p, c, -wq)  # modular integer sums: this restores the state exactly
@@ -451,22 +457,12 @@ class TSDFVolume:
         key_list = keys.tolist()
         index = self._index
         slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        absent = slots < 0
         # an absent block holds no term of the old map (its integration kept no voxel there)
-        roles[absent] &= 2
+        roles[slots < 0] &= 2
         keep = roles > 0
-        keys, roles, slots, absent = keys[keep], roles[keep], slots[keep], absent[keep]
+        keys, roles, slots = keys[keep], roles[keep], slots[keep]
         key_list = keys.tolist()
-        new = np.flatnonzero(absent)
-        if new.size:
-            if new.size > len(self._free):
-                self._grow(new.size - len(self._free))
-            free = self._free
-            new_slots = np.array([free.pop() for _ in range(new.size)], dtype=np.int64)
-            slots[new] = new_slots
-            self._coords[new_slots] = K_.unpack_keys(keys[new])
-            for key, slot in zip(keys[new].tolist(), new_slots.tolist()):
-                index[key] = slot
+        new = self._allocate(keys, slots)
         sat = np.zeros((changed.shape[0] + 1, changed.shape[1] + 1), dtype=np.int64)  # summed-area table
         sat[1:, 1:] = changed.cumsum(0, dtype=np.int64).cumsum(1)
         if use_color:

@@ -345,6 +345,18 @@ class _CostVolumeNet(nn.Module):
     recurrent: bool = False
     module_files: dict[str, str] = {}
 
+    def _build_modules(self, widths: FusionNetWidths, with_lstm: bool) -> None:
+        """The modules, in the original's order (the seed's draws and the state dict follow it); the
+        ConvLSTM between encoder and decoder only for the fusion network."""
+        self.widths = widths
+        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
+        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
+        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
+        if with_lstm:
+            self.lstm_fusion = LSTMFusion(16 * widths.hyper_channels)
+        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
+        self._build_planes(widths)
+
     def _build_planes(self, widths: FusionNetWidths) -> None:
         self.register_buffer(
             "planes", torch.as_tensor(depth_planes(widths.n_planes, widths.min_depth, widths.max_depth), dtype=torch.float32), persistent=False
@@ -397,13 +409,7 @@ class FusionNet(_CostVolumeNet):
 
     def __init__(self, widths: FusionNetWidths = FusionNetWidths()) -> None:
         super().__init__()
-        self.widths = widths
-        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
-        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
-        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
-        self.lstm_fusion = LSTMFusion(16 * widths.hyper_channels)
-        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
-        self._build_planes(widths)
+        self._build_modules(widths, with_lstm=True)
 
     def step(
         self,
@@ -471,12 +477,7 @@ class PairNet(_CostVolumeNet):
 
     def __init__(self, widths: FusionNetWidths = FusionNetWidths()) -> None:
         super().__init__()
-        self.widths = widths
-        self.feature_extractor = FeatureExtractor(widths.mnasnet_alpha)
-        self.feature_shrinker = FeatureShrinker(self.feature_extractor.out_channels, widths.fpn_channels)
-        self.cost_volume_encoder = CostVolumeEncoder(widths.fpn_channels, widths.hyper_channels, widths.n_planes)
-        self.cost_volume_decoder = CostVolumeDecoder(widths.hyper_channels, widths.min_depth, widths.max_depth)
-        self._build_planes(widths)
+        self._build_modules(widths, with_lstm=False)
 
     def step(
         self,

@@ -189,28 +189,61 @@ def cost_volume_loss(cost: torch.Tensor, gt: torch.Tensor, net: FusionNet | Pair
     return -picked.mean()
 
 
+def _run_features(net: FusionNet | PairNet, batch: Mapping[str, Any]):
+    """(batch on the network's device, normalised (B, L, 3, H, W) images, per-level (B, L, ...) features)."""
+    batch = to_device(batch, next(net.parameters()).device)
+    images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
+    b, length = images.shape[:2]
+    feats = net.features(images.flatten(0, 1))
+    return batch, images, [f.unflatten(0, (b, length)) for f in feats]
+
+
+def _measurement_inputs(batch: Mapping[str, Any], feats: list, j: int) -> tuple[list, list]:
+    """Keyframe j's measurement frames, per sample of the batch: their half-resolution features and poses."""
+    b, poses = feats[0].shape[0], batch["poses"]
+    n = batch["n_meas"][j]
+    meas_feats = [torch.stack([feats[0][s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+    if batch.get("detach_measurements", False):  # no gradient through the warp: ~2x cheaper backward
+        meas_feats = [m.detach() for m in meas_feats]
+    meas_poses = [torch.stack([poses[s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+    return meas_feats, meas_poses
+
+
+def _add_keyframe_loss(sums: tuple, net: FusionNet | PairNet, preds: Sequence[torch.Tensor], gt: torch.Tensor,
+                       extras: Mapping[str, torch.Tensor], cv_weight: float) -> tuple:
+    """(total, full-resolution L1-inv, cost-volume term) sums with one predicted keyframe added."""
+    total, full, cv_total = sums
+    losses = [_l1_inv(p, gt) for p in preds]
+    total = total + sum(losses)
+    full = full + losses[0].detach()
+    if cv_weight > 0:
+        cv = cost_volume_loss(extras["cost_volume"], gt, net)
+        total = total + cv_weight * cv
+        cv_total = cv_total + cv.detach()
+    return total, full, cv_total
+
+
+def _mean_loss(sums: tuple, cv_weight: float, count: int) -> tuple[torch.Tensor, dict]:
+    total, full, cv_total = sums
+    figures = {"l1_inv_full": float(full) / count}
+    if cv_weight > 0:
+        figures["cost_volume_ce"] = float(cv_total) / count
+    return total / count, figures
+
+
 def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
     """Run the LSTM along each sampled keyframe run; the summed five-scale L1-inv, averaged over keyframes.
 
     The batch's tensors are moved to ``net``'s device first (nothing is copied when they are there).
     """
-    batch = to_device(batch, next(net.parameters()).device)
-    images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
-    b, length = images.shape[:2]
-    feats = net.features(images.flatten(0, 1))
-    feats = [f.unflatten(0, (b, length)) for f in feats]
+    batch, images, feats = _run_features(net, batch)
+    length = images.shape[1]
     poses, k, depths = batch["poses"], batch["intrinsics"], batch["depths"]
     state, prev_pose = None, None
-    total = images.new_zeros(())
-    full = images.new_zeros(())
     cv_weight = float(batch.get("cost_volume_loss", 0.0))
-    cv_total = images.new_zeros(())
+    sums = (images.new_zeros(()), images.new_zeros(()), images.new_zeros(()))
     for j in range(1, length):
-        n = batch["n_meas"][j]
-        meas_feats = [torch.stack([feats[0][s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
-        if batch.get("detach_measurements", False):  # no gradient through the warp: ~2x cheaper backward
-            meas_feats = [m.detach() for m in meas_feats]
-        meas_poses = [torch.stack([poses[s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+        meas_feats, meas_poses = _measurement_inputs(batch, feats, j)
         gt = depths[:, j]
         bottom_size = (images.shape[-2] // 32, images.shape[-1] // 32)
         estimate = F.interpolate(gt[:, None], size=bottom_size, mode="nearest") if prev_pose is not None else None
@@ -221,51 +254,25 @@ def fusionnet_loss(net: FusionNet, batch: Mapping[str, Any]) -> tuple[torch.Tens
             extras=extras if cv_weight > 0 else None,
         )
         prev_pose = poses[:, j]
-        losses = [_l1_inv(p, gt) for p in preds]
-        total = total + sum(losses)
-        full = full + losses[0].detach()
-        if cv_weight > 0:
-            cv = cost_volume_loss(extras["cost_volume"], gt, net)
-            total = total + cv_weight * cv
-            cv_total = cv_total + cv.detach()
-    figures = {"l1_inv_full": float(full) / (length - 1)}
-    if cv_weight > 0:
-        figures["cost_volume_ce"] = float(cv_total) / (length - 1)
-    return total / (length - 1), figures
+        sums = _add_keyframe_loss(sums, net, preds, gt, extras, cv_weight)
+    return _mean_loss(sums, cv_weight, length - 1)
 
 
 def pairnet_loss(net: PairNet, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
     """Every keyframe of each run predicted from its measurement frames (no state); the summed five-scale
     L1-inv (+ the cost-volume term), averaged over keyframes."""
-    batch = to_device(batch, next(net.parameters()).device)
-    images = net.normalise_image(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
-    b, length = images.shape[:2]
-    feats = net.features(images.flatten(0, 1))
-    feats = [f.unflatten(0, (b, length)) for f in feats]
+    batch, images, feats = _run_features(net, batch)
+    length = images.shape[1]
     poses, k, depths = batch["poses"], batch["intrinsics"], batch["depths"]
     cv_weight = float(batch.get("cost_volume_loss", 0.0))
-    total, full, cv_total = images.new_zeros(()), images.new_zeros(()), images.new_zeros(())
+    sums = (images.new_zeros(()), images.new_zeros(()), images.new_zeros(()))
     for j in range(length):
-        n = batch["n_meas"][j]
-        meas_feats = [torch.stack([feats[0][s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
-        if batch.get("detach_measurements", False):
-            meas_feats = [m.detach() for m in meas_feats]
-        meas_poses = [torch.stack([poses[s, batch["measurements"][s][j][m]] for s in range(b)]) for m in range(n)]
+        meas_feats, meas_poses = _measurement_inputs(batch, feats, j)
         extras: dict[str, torch.Tensor] = {}
         preds, _ = net.step(images[:, j], poses[:, j], k, meas_feats, meas_poses,
                             ref_features=tuple(f[:, j] for f in feats), extras=extras if cv_weight > 0 else None)
-        gt = depths[:, j]
-        losses = [_l1_inv(p, gt) for p in preds]
-        total = total + sum(losses)
-        full = full + losses[0].detach()
-        if cv_weight > 0:
-            cv = cost_volume_loss(extras["cost_volume"], gt, net)
-            total = total + cv_weight * cv
-            cv_total = cv_total + cv.detach()
-    figures = {"l1_inv_full": float(full) / length}
-    if cv_weight > 0:
-        figures["cost_volume_ce"] = float(cv_total) / length
-    return total / length, figures
+        sums = _add_keyframe_loss(sums, net, preds, depths[:, j], extras, cv_weight)
+    return _mean_loss(sums, cv_weight, length)
 
 
 def evaluate_depth(net: FusionNet | PairNet, size: tuple[int, int], scenes: Sequence[SceneCache], n_meas: int = 2,
