@@ -85,3 +85,13 @@ def test_a_few_pixels_render_as_in_the_full_view_and_edge_cases():
     one = render_depth(MeshForRendering(np.array([[-1.0, -1.0, 2.0], [1.0, -1.0, 2.0], [0.0, 1.0, 2.0]]), np.array([[0, 1, 2]])),
                        K, np.eye(4), HW)
     assert set(np.unique(one).tolist()) == {0.0, 2.0} and (one == 2.0).sum() > 100
+
+
+def test_a_mesh_with_non_finite_or_dangling_vertices_is_a_clear_error():
+    """A method's mesh with a NaN vertex would render garbage (and then be scored): refused, naming it."""
+    v = np.array([[-1.0, -1.0, 2.0], [1.0, -1.0, 2.0], [0.0, 1.0, 2.0], [np.nan, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"1 of its 4 vertices used by faces are not finite \(first: vertex 3\)"):
+        MeshForRendering(v, np.array([[0, 1, 2], [1, 2, 3]]))
+    MeshForRendering(v, np.array([[0, 1, 2]]))  # an unused non-finite vertex is harmless
+    with pytest.raises(ValueError, match="faces refer to vertices 0..7, but there are 4 vertices"):
+        MeshForRendering(v, np.array([[0, 1, 7]]))

@@ -183,6 +183,14 @@ class MeshForRendering:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell_m: float = 0.25) -> None:
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+        if len(f) and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"mesh to render: faces refer to vertices {int(f.min())}..{int(f.max())}, "
+                             f"but there are {len(v)} vertices")
+        if len(f) and not np.isfinite(v).all() and not np.isfinite(v[np.unique(f)]).all():  # the cheap test first
+            used = np.unique(f)
+            bad = used[~np.isfinite(v[used]).all(axis=1)]
+            raise ValueError(f"mesh to render: {len(bad)} of its {len(v)} vertices used by faces are not finite "
+                             f"(first: vertex {int(bad[0])}); a method's mesh must have finite vertices")
         if len(f) == 0:
             self.corners = np.zeros((0, 3, 3))
             self.cell_start = np.zeros(1, dtype=np.int64)
