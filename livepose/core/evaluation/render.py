@@ -50,13 +50,18 @@ def _none_wanted(wanted, u_lo, u_hi, v_lo, v_hi, r0, r1, c0, c1):
 
 
 @njit(cache=True, nogil=True)
-def _render(corners, cell_start, cell_lo, cell_hi, world_to_cam, K, height, width, box, wanted, out):
+def _render(verts, faces, cell_start, cell_vstart, cell_lo, cell_hi, max_cell_verts, world_to_cam, K, height, width, box,
+            wanted, out):
     """Fill ``out`` (height, width) float32 with the nearest z-depth (0: no surface) in rows box[0] .. box[1] - 1
     and columns box[2] .. box[3] - 1 (the rest stays 0).
 
-    ``corners`` (F, 3, 3): each face's corners, grouped by cell (faces cell_start[k] ..
-    cell_start[k + 1] - 1 of cell k, whose corners lie in the box cell_lo[k] .. cell_hi[k]):
-    a cell wholly behind the camera or whose projection misses the pixel box is skipped.
+    ``faces`` (F, 3) index ``verts`` (Vc, 3), grouped by cell: faces cell_start[k] ..
+    cell_start[k + 1] - 1 of cell k use its own copies of their corners, verts
+    cell_vstart[k] .. cell_vstart[k + 1] - 1, which lie in the box cell_lo[k] .. cell_hi[k].
+    A cell wholly behind the camera or whose projection misses the pixel box is skipped;
+    the corners of a cell that is not are moved into the camera frame and projected once
+    (``max_cell_verts``: the most a cell has), not once per face that uses them: the same
+    arithmetic, so the same depths.
     ``wanted`` (height + 1, width + 1) int32: the summed-area table of the pixels asked
     for (all ones for a full render); a cell or face whose pixel box holds none is skipped.
     """
@@ -68,6 +73,13 @@ def _render(corners, cell_start, cell_lo, cell_hi, world_to_cam, K, height, widt
     r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
     zbuf = np.full((height, width), np.inf)
     corner = np.empty(3)
+    dxs = np.empty(width)  # each column's and row's ray direction, as (u - cx) / fx and (v - cy) / fy
+    for px in range(width):
+        dxs[px] = (px - cx) / fx
+    dys = np.empty(height)
+    for py in range(height):
+        dys[py] = (py - cy) / fy
+    cam = np.empty((max(max_cell_verts, 1), 5))  # a cell's corners: camera x, y, z and pixel u, v (z > 0)
     for k in range(cell_start.shape[0] - 1):
         # the cell's box: skipped when all 8 corners are behind the camera, or all project past one side of
         # the pixel box, or (all in front) the pixels they span hold none asked for
@@ -96,16 +108,28 @@ def _render(corners, cell_start, cell_lo, cell_hi, world_to_cam, K, height, widt
             continue
         if behind == 0 and _none_wanted(wanted, u_lo, u_hi, v_lo, v_hi, r0, r1, c0, c1):
             continue
+        vs = cell_vstart[k]
+        for i in range(vs, cell_vstart[k + 1]):
+            X, Y, Z = _to_camera(R, verts[i])
+            j = i - vs
+            cam[j, 0] = X
+            cam[j, 1] = Y
+            cam[j, 2] = Z
+            if Z > 0.0:
+                cam[j, 3] = fx * X / Z + cx
+                cam[j, 4] = fy * Y / Z + cy
         for f in range(cell_start[k], cell_start[k + 1]):
-            Ax, Ay, Az = _to_camera(R, corners[f, 0])
-            Bx, By, Bz = _to_camera(R, corners[f, 1])
-            Cx, Cy, Cz = _to_camera(R, corners[f, 2])
+            a, b, c = faces[f, 0] - vs, faces[f, 1] - vs, faces[f, 2] - vs
+            Az, Bz, Cz = cam[a, 2], cam[b, 2], cam[c, 2]
             if Az <= 0.0 and Bz <= 0.0 and Cz <= 0.0:
                 continue
+            Ax, Ay = cam[a, 0], cam[a, 1]
+            Bx, By = cam[b, 0], cam[b, 1]
+            Cx, Cy = cam[c, 0], cam[c, 1]
             if Az > 0.0 and Bz > 0.0 and Cz > 0.0:
-                ua, va = fx * Ax / Az + cx, fy * Ay / Az + cy
-                ub, vb = fx * Bx / Bz + cx, fy * By / Bz + cy
-                uc, vc = fx * Cx / Cz + cx, fy * Cy / Cz + cy
+                ua, va = cam[a, 3], cam[a, 4]
+                ub, vb = cam[b, 3], cam[b, 4]
+                uc, vc = cam[c, 3], cam[c, 4]
                 u_lo, u_hi = min(ua, ub, uc), max(ua, ub, uc)
                 v_lo, v_hi = min(va, vb, vc), max(va, vb, vc)
             else:  # crosses the camera plane: the box of its part in front of _CLIP_Z
@@ -150,21 +174,20 @@ def _render(corners, cell_start, cell_lo, cell_hi, world_to_cam, K, height, widt
             abx, aby, abz = Ay * Bz - Az * By, Az * Bx - Ax * Bz, Ax * By - Ay * Bx
             bcx, bcy, bcz = By * Cz - Bz * Cy, Bz * Cx - Bx * Cz, Bx * Cy - By * Cx
             cax, cay, caz = Cy * Az - Cz * Ay, Cz * Ax - Cx * Az, Cx * Ay - Cy * Ax
+            # branch-free per pixel (about a third faster: whether a pixel is inside is a coin toss for
+            # the branch predictor); den = 0: the ray lies in the triangle's plane, or it is degenerate
             for py in range(y0, y1 + 1):
-                dy = (py - cy) / fy
+                dy = dys[py]
                 for px in range(x0, x1 + 1):
-                    dx = (px - cx) / fx
+                    dx = dxs[px]
                     s1 = abx * dx + aby * dy + abz
                     s2 = bcx * dx + bcy * dy + bcz
                     s3 = cax * dx + cay * dy + caz
-                    if not ((s1 >= 0.0 and s2 >= 0.0 and s3 >= 0.0) or (s1 <= 0.0 and s2 <= 0.0 and s3 <= 0.0)):
-                        continue
                     den = nx * dx + ny * dy + nz
-                    if den == 0.0:  # the ray lies in the triangle's plane (or the triangle is degenerate)
-                        continue
-                    z = nA / den
-                    if z > 0.0 and z < zbuf[py, px]:
-                        zbuf[py, px] = z
+                    z = nA / den if den != 0.0 else -1.0
+                    zb = zbuf[py, px]
+                    inside = ((s1 >= 0.0) & (s2 >= 0.0) & (s3 >= 0.0)) | ((s1 <= 0.0) & (s2 <= 0.0) & (s3 <= 0.0))
+                    zbuf[py, px] = z if inside & (z > 0.0) & (z < zb) else zb
     for py in range(r0, r1):
         for px in range(c0, c1):
             z = zbuf[py, px]
@@ -191,10 +214,13 @@ class MeshForRendering:
             bad = used[~np.isfinite(v[used]).all(axis=1)]
             raise ValueError(f"mesh to render: {len(bad)} of its {len(v)} vertices used by faces are not finite "
                              f"(first: vertex {int(bad[0])}); a method's mesh must have finite vertices")
+        self.n_faces = len(f)
         if len(f) == 0:
-            self.corners = np.zeros((0, 3, 3))
-            self.cell_start = np.zeros(1, dtype=np.int64)
+            self.verts = np.zeros((0, 3))
+            self.faces = np.zeros((0, 3), dtype=np.int64)
+            self.cell_start = self.cell_vstart = np.zeros(1, dtype=np.int64)
             self.cell_lo = self.cell_hi = np.zeros((0, 3))
+            self.max_cell_verts = 0
             return
         cell = np.floor(v[f[:, 0]] / cell_m).astype(np.int64)
         cell -= cell.min(axis=0)
@@ -204,26 +230,45 @@ class MeshForRendering:
         key = key[order]
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
         self.cell_start = np.r_[starts, len(key)].astype(np.int64)
-        self.corners, self.cell_lo, self.cell_hi = _group(v, f, order, self.cell_start)
+        self.verts, self.faces, self.cell_vstart, self.cell_lo, self.cell_hi = _group(v, f, order, self.cell_start)
+        self.max_cell_verts = int(np.diff(self.cell_vstart).max())
 
 
 @njit(cache=True, nogil=True)
 def _group(v, f, order, cell_start):
-    """(F, 3, 3) corners of the faces in ``order``, and each cell's (C, 3) min / max corner."""
+    """The faces in ``order`` with each cell's own copy of the vertices its faces use.
+
+    Returns (Vc, 3) vertices (cell by cell, in first-use order), (F, 3) faces indexing
+    them, (C + 1,) the first vertex of each cell, and each cell's (C, 3) min / max corner.
+    """
     n_cells = cell_start.shape[0] - 1
-    corners = np.empty((order.shape[0], 3, 3))
+    n_faces = order.shape[0]
+    verts = np.empty((3 * n_faces, 3))
+    faces = np.empty((n_faces, 3), dtype=np.int64)
+    cell_vstart = np.zeros(n_cells + 1, dtype=np.int64)
+    seen_in = np.full(v.shape[0], -1, dtype=np.int64)  # the cell that last copied each vertex
+    copy_of = np.empty(v.shape[0], dtype=np.int64)
     lo = np.full((n_cells, 3), np.inf)
     hi = np.full((n_cells, 3), -np.inf)
+    n = 0
     for k in range(n_cells):
+        cell_vstart[k] = n
         for i in range(cell_start[k], cell_start[k + 1]):
             face = order[i]
             for j in range(3):
-                for a in range(3):
-                    x = v[f[face, j], a]
-                    corners[i, j, a] = x
-                    lo[k, a] = min(lo[k, a], x)
-                    hi[k, a] = max(hi[k, a], x)
-    return corners, lo, hi
+                g = f[face, j]
+                if seen_in[g] != k:
+                    seen_in[g] = k
+                    copy_of[g] = n
+                    for a in range(3):
+                        x = v[g, a]
+                        verts[n, a] = x
+                        lo[k, a] = min(lo[k, a], x)
+                        hi[k, a] = max(hi[k, a], x)
+                    n += 1
+                faces[i, j] = copy_of[g]
+    cell_vstart[n_cells] = n
+    return verts[:n].copy(), faces, cell_vstart, lo, hi
 
 
 def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tuple[int, int],
@@ -252,7 +297,7 @@ def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tu
         mask.reshape(-1)[pixels] = 1
     wanted = np.zeros((h + 1, w + 1), dtype=np.int32)  # summed-area table of the pixels asked for
     wanted[1:, 1:] = mask.cumsum(0, dtype=np.int32).cumsum(1, dtype=np.int32)
-    if len(mesh.corners):
-        _render(mesh.corners, mesh.cell_start, mesh.cell_lo, mesh.cell_hi, np.ascontiguousarray(np.linalg.inv(pose)),
-                np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
+    if mesh.n_faces:
+        _render(mesh.verts, mesh.faces, mesh.cell_start, mesh.cell_vstart, mesh.cell_lo, mesh.cell_hi, mesh.max_cell_verts,
+                np.ascontiguousarray(np.linalg.inv(pose)), np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
     return out if pixels is None else out.reshape(-1)[pixels]

@@ -71,8 +71,9 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
 
     depth (H, W) float32 metres; K (3, 3); cam_to_world (4, 4) camera-to-world (metres,
     OpenCV axes). Every ``stride``-th pixel is sampled at ``n_samples`` depths evenly
-    spread over [d - trunc, d + trunc]. Returns (M,) int64, -1 where nothing was hit
-    (duplicates kept; the caller sorts and deduplicates).
+    spread over [d - trunc, d + trunc]. Returns the (M,) int64 keys, sorted and unique
+    (deduplicated here: a frame's samples repeat a few hundred blocks thousands of
+    times, and ``np.unique`` of the raw list cost more than finding them).
 
     The set depends on this frame alone, which is what makes de-integration exact: a
     frame writes only into the blocks it touches itself.
@@ -80,7 +81,9 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
     H, W = depth.shape
     rows = (H + stride - 1) // stride
     cols = (W + stride - 1) // stride
-    out = np.full(rows * cols * n_samples, -1, dtype=np.int64)
+    out = np.empty(rows * cols * n_samples, dtype=np.int64)
+    n = 0
+    last = -1  # keys are >= 0: a run of samples in one block is written once
     fx = K[0, 0]
     fy = K[1, 1]
     cx = K[0, 2]
@@ -96,13 +99,32 @@ def touched_block_keys(depth, K, cam_to_world, voxel_size, block_size, trunc, ma
                 continue
             rx = (u - cx) / fx
             ry = (v - cy) / fy
-            base = (r * cols + c) * n_samples
             for s in range(n_samples):
                 z = d - trunc + step * s
                 if z <= 0.0:
                     continue
-                out[base + s] = _point_block_key(cam_to_world, rx * z, ry * z, z, inv_vs, block_size)
-    return out
+                key = _point_block_key(cam_to_world, rx * z, ry * z, z, inv_vs, block_size)
+                if key != last and key >= 0:  # (< 0: beyond the key range, dropped as before)
+                    out[n] = key
+                    n += 1
+                    last = key
+    return _sorted_unique(out[:n])
+
+
+@njit(cache=True, nogil=True)
+def _sorted_unique(keys):
+    """(M,) int64 -> its distinct values, sorted."""
+    if keys.shape[0] == 0:
+        return keys.copy()
+    s = np.sort(keys)
+    out = np.empty_like(s)
+    out[0] = s[0]
+    n = 1
+    for i in range(1, s.shape[0]):
+        if s[i] != out[n - 1]:
+            out[n] = s[i]
+            n += 1
+    return out[:n].copy()
 
 
 @njit(cache=True, nogil=True)

@@ -317,7 +317,7 @@ class TSDFVolume:
         pixel_m = max(self.max_depth, 1e-6) / max(k[0, 0], k[1, 1])
         stride = int(min(8, max(1, block_m / pixel_m / 4)))
         n_samples = int(math.ceil(2 * self.trunc / (block_m / 2))) + 1
-        keys = K_.touched_block_keys(
+        keys = K_.touched_block_keys(  # sorted, unique
             depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, n_samples
         )
         if self.carve_free_space:  # the band's blocks too, so carving never loses surface
@@ -326,9 +326,8 @@ class TSDFVolume:
             rays = K_.carved_block_keys(
                 depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, step, n_max
             )
-            keys = np.concatenate([keys, rays])
-        keys = keys[keys >= 0]
-        return np.unique(keys)
+            keys = np.unique(np.concatenate([keys, rays[rays >= 0]]))
+        return keys
 
     def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
         projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
