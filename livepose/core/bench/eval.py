@@ -12,7 +12,10 @@ simulated stream, strategy deintegrate), one after the other:
 
 CPU seconds of the process are reported next to wall seconds: on a shared machine they
 are the steadier figure. A short warm-up run comes first (numba kernels, the renderer's
-first call). Prints a table, then one JSON line. Extra arguments are ``livepose run`` overrides
+first call). The two replays alternate ``--repeat`` times (3 by default): each figure is
+the median over the pairs, and the ratio the median of the pairs' own ratios (one pair
+moved by 30% on the shared 2-core VM when its neighbours woke up; ``pairs`` in the JSON
+has each). Prints a table, then one JSON line. Extra arguments are ``livepose run`` overrides
 (``eval.stride=8``, ``max_frames=100``, ``posestream=static`` ...); ``--out DIR`` keeps
 the two run directories (default: a temporary folder).
 """
@@ -21,10 +24,12 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import json
 import os
 import platform
 import resource
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -65,6 +70,7 @@ def _one_run(overrides: list[str], out_dir: Path) -> tuple[dict[str, Any], float
     from livepose.core.runner import run_online
 
     cfg = compose("run", [*overrides, "overwrite=true"])  # a kept --out folder is measured again, never skipped
+    gc.collect()  # the last run's garbage is freed here, not inside this run's figures
     t0, c0 = time.perf_counter(), _cpu_s()
     metrics = run_online(cfg, out_dir)
     return metrics, time.perf_counter() - t0, _cpu_s() - c0
@@ -73,21 +79,42 @@ def _one_run(overrides: list[str], out_dir: Path) -> tuple[dict[str, Any], float
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="livepose bench eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=None, help="keep the two run directories here (default: a temporary folder)")
+    parser.add_argument("--repeat", type=int, default=3, help="pairs of runs (eval off, eval on) whose medians are reported (default 3)")
     args, extra = parser.parse_known_args(argv)
+    if args.repeat < 1:
+        parser.error(f"--repeat: expected a positive number of pairs, got {args.repeat}")
     overrides = _overrides(extra)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="livepose-bench-eval-"))
     base.mkdir(parents=True, exist_ok=True)
 
     # warm-up (numba kernels, the renderer's first call, imports): not part of the figures
     _one_run([*overrides, "max_frames=24", "eval.enabled=true"], base / "warmup")
-    recon, recon_wall, recon_cpu = _one_run([*overrides, "eval.enabled=false"], base / "recon_only")
-    full, full_wall, full_cpu = _one_run([*overrides, "eval.enabled=true"], base / "with_eval")
-    parts = _sum_rows(
-        base / "with_eval" / "checkpoints.csv",
-        ("gt_fuse_ms", "gt_mesh_ms", "trim_cull_ms", "trim_render_ms", "trim_fuse_ms", "trim_mesh_ms", "metrics_ms"),
-    )
+    pairs, part_runs = [], []
+    for _ in range(args.repeat):
+        recon, r_wall, r_cpu = _one_run([*overrides, "eval.enabled=false"], base / "recon_only")
+        full, f_wall, f_cpu = _one_run([*overrides, "eval.enabled=true"], base / "with_eval")
+        pairs.append({"recon_method_s": float(recon.get("recon_s") or 0.0), "recon_run_wall_s": r_wall, "recon_run_cpu_s": r_cpu,
+                      "eval_s": float(full.get("eval_s") or 0.0), "eval_run_wall_s": f_wall, "eval_run_cpu_s": f_cpu,
+                      "eval_overhead_cpu_s": f_cpu - r_cpu, "eval_over_recon_run_cpu": (f_cpu - r_cpu) / r_cpu if r_cpu else None,
+                      "fscore": full.get("fscore")})
+        part_runs.append(_sum_rows(
+            base / "with_eval" / "checkpoints.csv",
+            ("gt_fuse_ms", "gt_mesh_ms", "trim_cull_ms", "trim_render_ms", "trim_fuse_ms", "trim_mesh_ms", "metrics_ms"),
+        ))
+
+    if len({repr(p["fscore"]) for p in pairs}) > 1:  # the same run must score the same: never average that away
+        raise RuntimeError(f"livepose bench eval: the {args.repeat} runs of one config scored differently: "
+                           f"{[p['fscore'] for p in pairs]}")
+
+    def median(key: str) -> Any:
+        values = [p[key] for p in pairs if p[key] is not None]
+        return float(statistics.median(values)) if values else None
+
+    parts = {k: float(statistics.median(run[k] for run in part_runs)) for k in part_runs[0]} if part_runs[0] else {}
+    recon = {"recon_s": median("recon_method_s")}
+    recon_wall, recon_cpu, full_wall, full_cpu = (median(k) for k in ("recon_run_wall_s", "recon_run_cpu_s", "eval_run_wall_s", "eval_run_cpu_s"))
     n_ck = int(full.get("n_checkpoints") or 0)
-    eval_s = float(full.get("eval_s") or 0.0)
+    eval_s = median("eval_s")
     result = {
         "bench": "eval",
         "overrides": overrides,
@@ -105,13 +132,15 @@ def main(argv: list[str]) -> int:
         "eval_overhead_wall_s": full_wall - recon_wall,
         "recon_run_cpu_s": recon_cpu,
         "eval_run_cpu_s": full_cpu,
-        "eval_overhead_cpu_s": full_cpu - recon_cpu,
-        "eval_over_recon_run_cpu": (full_cpu - recon_cpu) / recon_cpu if recon_cpu else None,
+        "eval_overhead_cpu_s": median("eval_overhead_cpu_s"),
+        "eval_over_recon_run_cpu": median("eval_over_recon_run_cpu"),
         "eval_over_recon_method": eval_s / float(recon.get("recon_s") or float("nan")) if recon.get("recon_s") else None,
         "eval_over_recon_run": eval_s / recon_wall if recon_wall else None,
         "fscore": full.get("fscore"),
         "chamfer": full.get("chamfer"),
         "parts_s": parts,
+        "repeat": args.repeat,
+        "pairs": pairs,
         "threads": os.environ.get("OMP_NUM_THREADS", "default"),
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
@@ -129,6 +158,10 @@ def main(argv: list[str]) -> int:
     print(f"| run with evaluation (wall) | {full_wall:.2f} |")
     print(f"| evaluation overhead (wall difference) | {full_wall - recon_wall:.2f} |")
     print(f"| reconstruction run, eval off (CPU) | {recon_cpu:.2f} |")
-    print(f"| evaluation overhead (CPU difference) | {full_cpu - recon_cpu:.2f} |")
+    print(f"| evaluation overhead (CPU difference) | {result['eval_overhead_cpu_s']:.2f} |")
+    print(f"| evaluation overhead / reconstruction run (CPU) | {result['eval_over_recon_run_cpu']:.2f} |")
+    if args.repeat > 1:
+        print(f"(medians of {args.repeat} pairs; their ratios: "
+              + ", ".join(f"{p['eval_over_recon_run_cpu']:.2f}" for p in pairs if p['eval_over_recon_run_cpu'] is not None) + ")")
     print(json.dumps(result))
     return 0

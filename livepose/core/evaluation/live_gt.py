@@ -70,6 +70,8 @@ class LiveGroundTruth:
         self.volume = self._new_volume()
         #: frame index -> the (4, 4) camera-to-world pose it is fused with now
         self.integrated: dict[int, np.ndarray] = {}
+        #: frame index -> the blocks its fusion wrote to (so de-integrating it need not find them again)
+        self._blocks: dict[int, np.ndarray] = {}
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._cache_bytes = 0
         self._cache_limit = int(depth_cache_mb * 2**20)
@@ -159,11 +161,11 @@ class LiveGroundTruth:
         new = [i for i in target if i not in self.integrated]
         for i in sorted(lost + moved):
             depth, K = self.depth_and_intrinsics(i)
-            self.volume.deintegrate(depth, K, self.integrated.pop(i))
+            self.volume.deintegrate(depth, K, self.integrated.pop(i), blocks=self._blocks.pop(i, None))
         for i in sorted(moved + new):
             depth, K = self.depth_and_intrinsics(i)
             pose = target[i].copy()
-            self.volume.integrate(depth, K, pose)
+            self._blocks[i] = self.volume.integrate(depth, K, pose)
             self.integrated[i] = pose
         if moved or lost or new:
             self._mesh = None
@@ -180,7 +182,7 @@ class LiveGroundTruth:
     def rebuild(self, t: int, poses: np.ndarray) -> None:
         """Fuse GT_t from scratch (frames in index order); the reference for the tests."""
         self.volume = self._new_volume()
-        self.integrated = {}
+        self.integrated, self._blocks = {}, {}
         self._restore = None
         self._mesh = None
         self.update(t, poses)
@@ -211,7 +213,7 @@ class LiveGroundTruth:
         if poses.shape != (len(frames), 4, 4):
             raise ValueError(f"live ground truth state: expected ({len(frames)}, 4, 4) poses for {len(frames)} frames, got {poses.shape}")
         self.volume = self._new_volume()
-        self.integrated = {}
+        self.integrated, self._blocks = {}, {}
         self._restore = {int(i): p for i, p in zip(frames, poses)}
         self.t = None if int(state["t"]) < 0 else int(state["t"])
         self._mesh = None
@@ -221,5 +223,5 @@ class LiveGroundTruth:
         restore, self._restore = self._restore, None
         for i in sorted(restore or {}):
             depth, K = self.depth_and_intrinsics(i)
-            self.volume.integrate(depth, K, restore[i])
+            self._blocks[i] = self.volume.integrate(depth, K, restore[i])
             self.integrated[i] = restore[i]

@@ -287,17 +287,52 @@ def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tu
     out = np.zeros((h, w), dtype=np.float32)
     if pixels is not None and len(pixels) == 0:
         return np.zeros(0, dtype=np.float32)
-    mask = np.ones((h, w), dtype=np.int32)
     if pixels is None:
-        box = np.array([0, h, 0, w], dtype=np.int64)
+        box, wanted = np.array([0, h, 0, w], dtype=np.int64), _all_pixels_table(h, w)
     else:
-        r, c = np.divmod(np.asarray(pixels, dtype=np.int64), w)
-        box = np.array([r.min(), r.max() + 1, c.min(), c.max() + 1], dtype=np.int64)
-        mask[:] = 0
-        mask.reshape(-1)[pixels] = 1
-    wanted = np.zeros((h + 1, w + 1), dtype=np.int32)  # summed-area table of the pixels asked for
-    wanted[1:, 1:] = mask.cumsum(0, dtype=np.int32).cumsum(1, dtype=np.int32)
+        pixels = np.asarray(pixels, dtype=np.int64)
+        if pixels.ndim != 1 or pixels.min() < 0 or pixels.max() >= h * w:
+            raise ValueError(f"render_depth: pixels must be flat indices 0..{h * w - 1} of the {h}x{w} image")
+        box, wanted = _pixels_table(pixels, h, w)
     if mesh.n_faces:
         _render(mesh.verts, mesh.faces, mesh.cell_start, mesh.cell_vstart, mesh.cell_lo, mesh.cell_hi, mesh.max_cell_verts,
                 np.ascontiguousarray(np.linalg.inv(pose)), np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
     return out if pixels is None else out.reshape(-1)[pixels]
+
+
+_ALL_PIXELS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _all_pixels_table(h: int, w: int) -> np.ndarray:
+    """The (h + 1, w + 1) summed-area table of a full render (read only; one per image size)."""
+    table = _ALL_PIXELS.get((h, w))
+    if table is None:
+        table = np.zeros((h + 1, w + 1), dtype=np.int32)
+        table[1:, 1:] = np.arange(1, h + 1, dtype=np.int32)[:, None] * np.arange(1, w + 1, dtype=np.int32)[None, :]
+        table.setflags(write=False)
+        if len(_ALL_PIXELS) > 16:
+            _ALL_PIXELS.clear()
+        _ALL_PIXELS[(h, w)] = table
+    return table
+
+
+@njit(cache=True, nogil=True)
+def _pixels_table(pixels, h, w):
+    """(rows r0, r1 and columns c0, c1 that hold the flat ``pixels``, (h + 1, w + 1) int32
+    summed-area table of them) for :func:`_render`."""
+    mask = np.zeros((h, w), dtype=np.int32)
+    r0, r1, c0, c1 = h, 0, w, 0
+    for i in range(pixels.shape[0]):
+        r = pixels[i] // w
+        c = pixels[i] - r * w
+        mask[r, c] = 1
+        r0, r1, c0, c1 = min(r0, r), max(r1, r + 1), min(c0, c), max(c1, c + 1)
+    table = np.zeros((h + 1, w + 1), dtype=np.int32)
+    for r in range(h):
+        row = 0
+        for c in range(w):
+            row += mask[r, c]
+            table[r + 1, c + 1] = table[r, c + 1] + row
+    box = np.empty(4, dtype=np.int64)
+    box[0], box[1], box[2], box[3] = r0, r1, c0, c1
+    return box, table

@@ -22,6 +22,7 @@ import time
 from typing import Any, Iterator, Optional, Sequence
 
 import numpy as np
+from numba import njit
 
 from livepose.core.tsdf import TSDFVolume
 from livepose.core.tsdf.mesh import splitmix64
@@ -142,35 +143,51 @@ def triangle_keys(mesh: Any) -> np.ndarray:
         return splitmix64(splitmix64(splitmix64(lo) ^ mid) ^ hi)
 
 
-def _member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a),) bool: a[i] in b (sort both + binary search of the sorted queries, which
-    walks ``b`` in order: about 3x faster than searching in ``a``'s order, 5x np.isin)."""
-    if len(b) == 0:
-        return np.zeros(len(a), dtype=bool)
-    sb = np.sort(b)
-    order = np.argsort(a)
-    sa = a[order]
-    pos = np.minimum(np.searchsorted(sb, sa), len(sb) - 1)
-    out = np.empty(len(a), dtype=bool)
-    out[order] = sb[pos] == sa
-    return out
+@njit(cache=True, nogil=True)
+def _not_in_other(ka, order_a, kb, order_b):
+    """(len(ka),) and (len(kb),) bool: ka[i] not in kb, kb[j] not in ka; ``order_*`` sorts each
+    (one merge of the two sorted lists)."""
+    gone_a = np.zeros(ka.shape[0], dtype=np.bool_)
+    gone_b = np.zeros(kb.shape[0], dtype=np.bool_)
+    i = j = 0
+    na, nb = ka.shape[0], kb.shape[0]
+    while i < na and j < nb:
+        x, y = ka[order_a[i]], kb[order_b[j]]
+        if x < y:
+            gone_a[order_a[i]] = True
+            i += 1
+        elif y < x:
+            gone_b[order_b[j]] = True
+            j += 1
+        else:
+            while i < na and ka[order_a[i]] == x:
+                i += 1
+            while j < nb and kb[order_b[j]] == x:
+                j += 1
+    for r in range(i, na):
+        gone_a[order_a[r]] = True
+    for r in range(j, nb):
+        gone_b[order_b[r]] = True
+    return gone_a, gone_b
 
 
-def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np.ndarray] = None, new_keys: Optional[np.ndarray] = None) -> np.ndarray:
+def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np.ndarray] = None, new_keys: Optional[np.ndarray] = None,
+                  old_order: Optional[np.ndarray] = None, new_order: Optional[np.ndarray] = None) -> np.ndarray:
     """(N, 2, 3) min/max corners of boxes that hold every triangle in one mesh but not the other.
 
     Triangles are grouped by the ``cell_m`` cell of their first corner; each box bounds
     all three corners of its group's triangles, so a view whose frustum misses every
     box renders ``old`` and ``new`` identically. ``*_keys``: :func:`triangle_keys`
-    of the meshes when already known.
+    of the meshes when already known, ``*_order``: their ``np.argsort`` (a trimmer
+    keeps both from the last checkpoint, so each mesh's keys are sorted once).
     """
     ka = triangle_keys(old) if old_keys is None else old_keys
     kb = triangle_keys(new) if new_keys is None else new_keys
+    oa = np.argsort(ka) if old_order is None else old_order
+    ob = np.argsort(kb) if new_order is None else new_order
+    gone_old, gone_new = _not_in_other(ka, oa, kb, ob)
     tris = []
-    for mesh, mine, other in ((old, ka, kb), (new, kb, ka)):
-        if len(mine) == 0:
-            continue
-        gone = ~_member(mine, other)
+    for mesh, gone in ((old, gone_old), (new, gone_new)):
         if gone.any():
             tris.append(np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[gone]])
     if not tris:
@@ -187,28 +204,94 @@ def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np
     return np.stack([lo, hi], axis=1)
 
 
-def _boxes_outside_view(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], lo: np.ndarray, hi: np.ndarray,
-                        max_depth: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(N,) True where box [lo, hi] ((N, 3) each) lies wholly outside the view frustum
-    (behind the camera, beyond ``max_depth`` or past one image border, 1 pixel margin),
-    and its 8 corners in camera coordinates (x, y, z: (N, 8) each). ``pose`` is
-    camera-to-world (metres, OpenCV axes)."""
-    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
-    world_to_cam = np.linalg.inv(pose)
-    c = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    x, y, z = c[..., 0], c[..., 1], c[..., 2]
-    h, w = hw
-    u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
-    v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
-    out = (
-        (z <= 0).all(1)
-        | (z > max_depth).all(1)
-        | (x < u0 * z).all(1)
-        | (x > u1 * z).all(1)
-        | (y < v0 * z).all(1)
-        | (y > v1 * z).all(1)
-    )
-    return out, (x, y, z)
+@njit(cache=True, nogil=True)
+def _cull_view(corners, w2c, K, h, w, max_depth, all_fraction):
+    """One view against boxes ((N, 8, 3) corners, world): (kind, flat pixel indices).
+
+    kind 0: no box can meet a ray of this view closer than ``max_depth`` (each lies wholly
+    behind the camera, beyond max_depth, or past one plane of the pyramid through the
+    outermost pixel centres, 1 pixel margin); 1: a seen box reaches behind the camera
+    plane, or the pixels below cover more than ``all_fraction`` of the image (render it
+    all); 2: the pixels whose ray may meet a box: the union of the rectangles spanned by
+    each seen box's projected corners, widened by one pixel (every corner is in front).
+    ``w2c`` (4, 4) world-to-camera.
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u0, u1 = (-1.0 - cx) / fx, (w - cx) / fx
+    v0, v1 = (-1.0 - cy) / fy, (h - cy) / fy
+    marks = np.zeros((h + 1, w + 1), dtype=np.int32)  # +1 / -1 at rectangle corners, then a 2D prefix sum
+    xs = np.empty(8)
+    ys = np.empty(8)
+    zs = np.empty(8)
+    seen_any = False
+    for b in range(corners.shape[0]):
+        behind = beyond = left = right = top = bottom = 0
+        near = False
+        for m in range(8):
+            X, Y, Z = corners[b, m, 0], corners[b, m, 1], corners[b, m, 2]
+            x = w2c[0, 0] * X + w2c[0, 1] * Y + w2c[0, 2] * Z + w2c[0, 3]
+            y = w2c[1, 0] * X + w2c[1, 1] * Y + w2c[1, 2] * Z + w2c[1, 3]
+            z = w2c[2, 0] * X + w2c[2, 1] * Y + w2c[2, 2] * Z + w2c[2, 3]
+            xs[m], ys[m], zs[m] = x, y, z
+            behind += z <= 0.0
+            beyond += z > max_depth
+            left += x < u0 * z
+            right += x > u1 * z
+            top += y < v0 * z
+            bottom += y > v1 * z
+            near |= z <= 1e-6
+        if behind == 8 or beyond == 8 or left == 8 or right == 8 or top == 8 or bottom == 8:
+            continue
+        seen_any = True
+        if near:
+            return 1, np.zeros(0, dtype=np.int64)
+        ulo = vlo = np.inf
+        uhi = vhi = -np.inf
+        for m in range(8):
+            u = fx * xs[m] / zs[m] + cx
+            v = fy * ys[m] / zs[m] + cy
+            ulo, uhi, vlo, vhi = min(ulo, u), max(uhi, u), min(vlo, v), max(vhi, v)
+        cu0 = int(min(max(np.floor(ulo) - 1.0, 0.0), w - 1.0))
+        cu1 = int(min(max(np.ceil(uhi) + 1.0, 0.0), w - 1.0))
+        cv0 = int(min(max(np.floor(vlo) - 1.0, 0.0), h - 1.0))
+        cv1 = int(min(max(np.ceil(vhi) + 1.0, 0.0), h - 1.0))
+        marks[cv0, cu0] += 1
+        marks[cv0, cu1 + 1] -= 1
+        marks[cv1 + 1, cu0] -= 1
+        marks[cv1 + 1, cu1 + 1] += 1
+    if not seen_any:
+        return 0, np.zeros(0, dtype=np.int64)
+    pix = np.empty(h * w, dtype=np.int64)
+    n = 0
+    for r in range(h):
+        run = 0
+        for c in range(w):
+            if r > 0:
+                marks[r, c] += marks[r - 1, c]  # column sums, row by row
+            run += marks[r, c]
+            if run > 0:
+                pix[n] = r * w + c
+                n += 1
+    if n > all_fraction * h * w:
+        return 1, np.zeros(0, dtype=np.int64)
+    return 2, pix[:n].copy()
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) min/max corners -> (N, 8, 3) float64 box corners."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 2, 3)
+    lo, hi = b[:, 0], b[:, 1]
+    return np.ascontiguousarray(np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1))
+
+
+#: a view whose changed pixels cover more than this part of the image is rendered whole
+_ALL_FRACTION = 0.7
+
+
+def _cull(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], corners: np.ndarray, max_depth: float):
+    w2c = np.ascontiguousarray(np.linalg.inv(np.asarray(pose, dtype=np.float64)))
+    return _cull_view(corners, w2c, np.ascontiguousarray(K, dtype=np.float64), int(hw[0]), int(hw[1]), float(max_depth),
+                      _ALL_FRACTION)
 
 
 def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> bool:
@@ -217,23 +300,11 @@ def view_sees_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes:
     Conservative: a box is out when its 8 corners all lie beyond one plane of the
     pyramid through the outermost pixel centres (1 pixel margin), behind the camera, or
     deeper than ``max_depth`` (those depths are ignored by the fusion anyway).
+    ``pose`` is camera-to-world (metres, OpenCV axes).
     """
     if len(boxes) == 0:
         return False
-    lo, hi = boxes[:, 0], boxes[:, 1]
-    return bool((~_boxes_outside_view(K, pose, hw, lo, hi, max_depth)[0]).any())
-
-
-def _pixel_rects(K: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, h: int, w: int):
-    """Per box, the pixel rectangle (cu0, cu1, cv0, cv1; inclusive, 1 px margin, clipped) its (B, 8)
-    camera-space corners project to (all corners in front of the camera)."""
-    u = K[0, 0] * x / z + K[0, 2]
-    v = K[1, 1] * y / z + K[1, 2]
-    cu0 = np.clip(np.floor(u.min(1)) - 1, 0, w - 1).astype(np.int64)
-    cu1 = np.clip(np.ceil(u.max(1)) + 1, 0, w - 1).astype(np.int64)
-    cv0 = np.clip(np.floor(v.min(1)) - 1, 0, h - 1).astype(np.int64)
-    cv1 = np.clip(np.ceil(v.max(1)) + 1, 0, h - 1).astype(np.int64)
-    return cu0, cu1, cv0, cv1
+    return _cull(K, pose, hw, _box_corners(boxes), max_depth)[0] != 0
 
 
 def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], boxes: np.ndarray, max_depth: float) -> Optional[np.ndarray]:
@@ -245,88 +316,29 @@ def pixels_seeing_boxes(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], bo
     may be seen reaches behind the camera plane, or the rectangles cover most of the image.
     ``pose`` is camera-to-world (metres, OpenCV axes).
     """
-    h, w = hw
     if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
-    lo, hi = boxes[:, 0], boxes[:, 1]
-    out, (x, y, z) = _boxes_outside_view(K, pose, hw, lo, hi, max_depth)
-    seen = ~out
-    if not seen.any():
-        return np.zeros(0, dtype=np.int64)
-    x, y, z = x[seen], y[seen], z[seen]
-    if (z <= 1e-6).any():
-        return None
-    cu0, cu1, cv0, cv1 = _pixel_rects(K, x, y, z, h, w)
-    # union of the rectangles: +1/-1 at their corners, then a 2D prefix sum
-    marks = np.zeros((h + 1, w + 1), dtype=np.int64)
-    np.add.at(marks, (cv0, cu0), 1)
-    np.add.at(marks, (cv0, cu1 + 1), -1)
-    np.add.at(marks, (cv1 + 1, cu0), -1)
-    np.add.at(marks, (cv1 + 1, cu1 + 1), 1)
-    mask = marks.cumsum(0).cumsum(1)[:h, :w] > 0
-    pix = np.flatnonzero(mask)
-    return None if len(pix) > 0.7 * h * w else pix
+    kind, pix = _cull(K, pose, hw, _box_corners(boxes), max_depth)
+    return None if kind == 1 else pix
 
 
 def cull_views(cameras: Sequence[Camera], boxes: np.ndarray, max_depth: float) -> list[Optional[np.ndarray]]:
     """:func:`view_sees_boxes` and :func:`pixels_seeing_boxes` for many views at once.
 
-    Why: at ``eval.stride=1`` a checkpoint has hundreds of unchanged views, and testing
-    them one by one (a small numpy pipeline each) cost more than the renders it saves.
     Returns, per camera, what :func:`pixels_seeing_boxes` returns where
     :func:`view_sees_boxes` is True, and an empty array where it is False: the flat
     indices of the pixels to cast again, None (cast the whole view), or an empty array
-    (nothing to cast).
-    The same arithmetic as the one-view functions, so the same answers
-    (tests/test_trim.py checks it).
+    (nothing to cast). One compiled pass per view (at ``eval.stride=1`` a checkpoint
+    tests hundreds of unchanged views; numpy's pipeline cost more than the renders it
+    saved), the same function as the one-view calls, so the same answers.
     """
-    n_views = len(cameras)
-    if n_views == 0:
-        return []
     if len(boxes) == 0:
-        return [np.zeros(0, dtype=np.int64) for _ in range(n_views)]
-    lo, hi = boxes[:, 0], boxes[:, 1]
-    corners = np.stack([np.where(np.array(m, bool), hi, lo) for m in np.ndindex(2, 2, 2)], axis=1)  # (N, 8, 3)
-    out: list[Optional[np.ndarray]] = [np.zeros(0, dtype=np.int64)] * n_views
-    # views of one image size and intrinsics are handled together (a sequence has one or a few)
-    groups: dict[tuple, list[int]] = {}
-    for i, (K, _, hw) in enumerate(cameras):
-        groups.setdefault((int(hw[0]), int(hw[1]), np.asarray(K, dtype=np.float64).tobytes()), []).append(i)
-    for (h, w, _), idx in groups.items():
-        K = np.asarray(cameras[idx[0]][0], dtype=np.float64)
-        world_to_cam = np.linalg.inv(np.stack([np.asarray(cameras[i][1], dtype=np.float64) for i in idx]))  # (V, 4, 4)
-        c = corners[None] @ np.swapaxes(world_to_cam[:, None, :3, :3], -1, -2) + world_to_cam[:, None, None, :3, 3]
-        x, y, z = c[..., 0], c[..., 1], c[..., 2]  # (V, N, 8)
-        u0, u1 = (-1.0 - K[0, 2]) / K[0, 0], (w - K[0, 2]) / K[0, 0]
-        v0, v1 = (-1.0 - K[1, 2]) / K[1, 1], (h - K[1, 2]) / K[1, 1]
-        outside = (
-            (z <= 0).all(2) | (z > max_depth).all(2) | (x < u0 * z).all(2) | (x > u1 * z).all(2)
-            | (y < v0 * z).all(2) | (y > v1 * z).all(2)
-        )  # (V, N)
-        seen = ~outside
-        sees = seen.any(1)
-        behind = ((z <= 1e-6).any(2) & seen).any(1)  # a seen box reaching behind the camera: render it all
-        rect_views = np.flatnonzero(sees & ~behind)
-        for j in np.flatnonzero(sees & behind):
-            out[idx[j]] = None
-        if not len(rect_views):
-            continue
-        per_chunk = max(1, 4_000_000 // ((h + 1) * (w + 1)))  # bounds the masks' memory at full resolution
-        for start in range(0, len(rect_views), per_chunk):
-            chunk = rect_views[start : start + per_chunk]
-            vi, bi = np.nonzero(seen[chunk])  # (view, box) pairs
-            xs, ys, zs = x[chunk][vi, bi], y[chunk][vi, bi], z[chunk][vi, bi]  # (P, 8)
-            cu0, cu1, cv0, cv1 = _pixel_rects(K, xs, ys, zs, h, w)
-            # union of each view's rectangles: +1/-1 at their corners, then a 2D prefix sum
-            marks = np.zeros((len(chunk), h + 1, w + 1), dtype=np.int32)
-            np.add.at(marks, (vi, cv0, cu0), 1)
-            np.add.at(marks, (vi, cv0, cu1 + 1), -1)
-            np.add.at(marks, (vi, cv1 + 1, cu0), -1)
-            np.add.at(marks, (vi, cv1 + 1, cu1 + 1), 1)
-            masks = marks.cumsum(1, dtype=np.int32).cumsum(2, dtype=np.int32)[:, :h, :w] > 0
-            counts = masks.reshape(len(chunk), -1).sum(1)
-            for r, j in enumerate(chunk):
-                out[idx[j]] = None if counts[r] > 0.7 * h * w else np.flatnonzero(masks[r])
+        return [np.zeros(0, dtype=np.int64) for _ in cameras]
+    corners = _box_corners(boxes)
+    out: list[Optional[np.ndarray]] = []
+    for K, P, hw in cameras:
+        kind, pix = _cull(K, P, hw, corners, max_depth)
+        out.append(None if kind == 1 else pix)
     return out
 
 
@@ -354,9 +366,12 @@ class MeshTrimmer:
         self._volume: Optional[TSDFVolume] = None
         #: view key -> (K, pose, rendered depth) currently fused in the incremental volume
         self._fused: dict[int, FusedView] = {}
+        #: view key -> the blocks its fused depth wrote to (TSDFVolume.integrate's return value)
+        self._blocks: dict[int, np.ndarray] = {}
         self._mesh = None
         self._last_input = None  # the mesh of the last update (to find what changed)
-        self._last_keys: Optional[np.ndarray] = None
+        self._last_keys: Optional[np.ndarray] = None  # its triangle_keys
+        self._last_order: Optional[np.ndarray] = None  # and their argsort
 
     def _new_volume(self) -> TSDFVolume:
         return TSDFVolume(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, max_depth=self.max_depth, color=False)
@@ -408,10 +423,11 @@ class MeshTrimmer:
         if self._volume is None:
             self._volume = self._new_volume()
         keys_now = triangle_keys(mesh)
-        keys, pixels = self._plan_renders(mesh, views, keys_now)
+        order_now = np.argsort(keys_now)
+        keys, pixels = self._plan_renders(mesh, views, keys_now, order_now)
         c0 = time.perf_counter()
         render_s, fuse_s, n_refused = self._render_and_refuse(mesh, views, keys, pixels)
-        self._last_input, self._last_keys = mesh, keys_now
+        self._last_input, self._last_keys, self._last_order = mesh, keys_now, order_now
         f0 = time.perf_counter()
         n_refused += self._drop_views_not_in(views)
         fuse_s += time.perf_counter() - f0
@@ -429,7 +445,7 @@ class MeshTrimmer:
         }
         return self._mesh
 
-    def _plan_renders(self, mesh: Any, views: dict[int, Camera], keys_now: np.ndarray
+    def _plan_renders(self, mesh: Any, views: dict[int, Camera], keys_now: np.ndarray, order_now: np.ndarray
                       ) -> tuple[list[int], list[Optional[np.ndarray]]]:
         """The views to render again, in frame order, each with the pixels to cast (None: all of them).
 
@@ -440,7 +456,8 @@ class MeshTrimmer:
         fused = self._fused
         boxes = None
         if self._last_input is not None:
-            boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now)
+            boxes = changed_boxes(self._last_input, mesh, old_keys=self._last_keys, new_keys=keys_now,
+                                  old_order=self._last_order, new_order=order_now)
         keys, pixels, same = [], [], []
         for k in sorted(views):
             K, P, hw = views[k]
@@ -481,13 +498,15 @@ class MeshTrimmer:
             old = fused.get(key)
             if old is not None and np.array_equal(old[1], P) and np.array_equal(old[0], K) and np.array_equal(old[2], depth):
                 continue
+            blocks = self._blocks.pop(key, None)
             if old is not None and old[2].any() and depth.any() and np.array_equal(old[1], P) and np.array_equal(old[0], K):
-                vol.replace_depth(old[2], depth, K, P)  # the same as below; re-meshes only what changed
+                # the same as below; re-meshes only what changed
+                self._blocks[key] = vol.replace_depth(old[2], depth, K, P, old_blocks=blocks)
             else:
                 if old is not None and old[2].any():
-                    vol.deintegrate(old[2], old[0], old[1])
+                    vol.deintegrate(old[2], old[0], old[1], blocks=blocks)
                 if depth.any():
-                    vol.integrate(depth, K, P)
+                    self._blocks[key] = vol.integrate(depth, K, P)
             fused[key] = (np.array(K, dtype=np.float64), np.array(P, dtype=np.float64), depth)
             n_refused += 1
             fuse_s += time.perf_counter() - r1
@@ -498,10 +517,11 @@ class MeshTrimmer:
         gone = [k for k in self._fused if k not in views]
         for key in gone:
             K, P, depth = self._fused.pop(key)
+            blocks = self._blocks.pop(key, None)
             if depth.any():
-                self._volume.deintegrate(depth, K, P)
+                self._volume.deintegrate(depth, K, P, blocks=blocks)
         return len(gone)
 
     def reset(self) -> None:
         """Forget the incremental volume; the next :meth:`update` fuses every view."""
-        self._volume, self._fused, self._mesh, self._last_input = None, {}, None, None
+        self._volume, self._fused, self._blocks, self._mesh, self._last_input = None, {}, {}, None, None

@@ -401,6 +401,52 @@ def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size
 
 
 @njit(cache=True, nogil=True)
+def changed_pixels_table(depth_old, depth_new, color_old, color_new, use_color):
+    """(number of pixels whose reading (or colour) differs, their (H + 1, W + 1) int64
+    summed-area table) for :func:`replace_blocks`; one pass instead of numpy's five."""
+    H, W = depth_old.shape
+    sat = np.zeros((H + 1, W + 1), dtype=np.int64)
+    total = 0
+    for r in range(H):
+        row = 0
+        for c in range(W):
+            diff = depth_old[r, c] != depth_new[r, c]
+            if use_color and not diff:
+                diff = (color_old[r, c, 0] != color_new[r, c, 0] or color_old[r, c, 1] != color_new[r, c, 1]
+                        or color_old[r, c, 2] != color_new[r, c, 2])
+            row += diff
+            sat[r + 1, c + 1] = sat[r, c + 1] + row
+        total += row
+    return total, sat
+
+
+@njit(cache=True, nogil=True)
+def merge_roles(keys_old, keys_new):
+    """The union of two sorted unique key lists, and per key 1 (only in the first), 2 (only
+    in the second) or 3 (in both): the block roles of :func:`replace_blocks`."""
+    n_old, n_new = keys_old.shape[0], keys_new.shape[0]
+    keys = np.empty(n_old + n_new, dtype=np.int64)
+    roles = np.empty(n_old + n_new, dtype=np.int64)
+    i = j = n = 0
+    while i < n_old or j < n_new:
+        if j == n_new or (i < n_old and keys_old[i] < keys_new[j]):
+            keys[n] = keys_old[i]
+            roles[n] = 1
+            i += 1
+        elif i == n_old or keys_new[j] < keys_old[i]:
+            keys[n] = keys_new[j]
+            roles[n] = 2
+            j += 1
+        else:
+            keys[n] = keys_old[i]
+            roles[n] = 3
+            i += 1
+            j += 1
+        n += 1
+    return keys[:n].copy(), roles[:n].copy()
+
+
+@njit(cache=True, nogil=True)
 def replace_blocks(
     stats,
     start,

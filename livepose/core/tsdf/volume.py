@@ -81,6 +81,14 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+def _block_list(blocks: Any) -> np.ndarray:
+    """A caller's ``blocks`` (what :meth:`TSDFVolume.integrate` returned) as (M,) int64."""
+    b = np.asarray(blocks)
+    if b.ndim != 1 or b.dtype != np.int64:
+        raise ValueError(f"blocks: expected the (M,) int64 keys integrate() returned, got {b.dtype} {tuple(b.shape)}")
+    return b
+
+
 def _run_chunked(job, n_items: int, chunk: int = _CHUNK_BLOCKS) -> None:
     """Run ``job(start, stop)`` over [0, n_items) in chunks, on this thread and helpers.
 
@@ -344,7 +352,8 @@ class TSDFVolume:
         _run_chunked(job, slots.shape[0])
         return stats
 
-    def integrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None) -> None:
+    def integrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None,
+                  blocks: Optional[np.ndarray] = None) -> np.ndarray:
         """Fuse one depth map.
 
         Args:
@@ -354,9 +363,17 @@ class TSDFVolume:
             weight: the frame's weight (stored in units of 1/16).
             color: (H, W, 3) uint8 RGB aligned with the depth; required when the volume
                 has ``color=True``, ignored otherwise.
+            blocks: what an earlier call with this depth, intrinsics and pose returned (see
+                below), to skip finding them again; anything else breaks exact de-integration.
+        Returns:
+            (M,) int64 sorted keys of the blocks this frame writes to, a function of depth,
+            intrinsics and pose alone. A caller that keeps fused frames (the evaluation)
+            passes them back as ``blocks`` to the :meth:`deintegrate` of the same frame.
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
-        self._integrate_keys(self._touched_keys(d, k, p), d, k, p, wq, c)
+        keys = self._touched_keys(d, k, p) if blocks is None else _block_list(blocks)
+        self._integrate_keys(keys, d, k, p, wq, c)
+        return keys
 
     def _integrate_keys(self, keys: np.ndarray, d, k, p, wq: int, c) -> None:
         """:meth:`integrate` of a prepared frame into the blocks ``keys`` (sorted unique)."""
@@ -384,17 +401,18 @@ class TSDFVolume:
         if empty_new.size:
             self._release([key_list[i] for i in empty_new.tolist()], slots[empty_new])
 
-    def deintegrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None) -> None:
+    def deintegrate(self, depth: Any, intrinsics: Any, pose: Any, weight: float = 1.0, color: Any = None,
+                    blocks: Optional[np.ndarray] = None) -> None:
         """Remove a frame fused earlier: the same arguments as its :meth:`integrate` call.
 
         ``pose`` is the (4, 4) camera-to-world (metres, OpenCV axes) the frame was
         integrated with. Voxels whose weight returns to 0 become unobserved; blocks with
         no observed voxel left are freed. Raises ``ValueError`` (and leaves the volume
         unchanged) when the frame was evidently never integrated (a weight would go
-        negative).
+        negative). ``blocks``: what that :meth:`integrate` returned (optional).
         """
         d, k, p, wq, c = self._prepare(depth, intrinsics, pose, weight, color)
-        self._deintegrate_keys(self._touched_keys(d, k, p), d, k, p, wq, c)
+        self._deintegrate_keys(self._touched_keys(d, k, p) if blocks is None else _block_list(blocks), d, k, p, wq, c)
 
     def _deintegrate_keys(self, keys: np.ndarray, d, k, p, wq: int, c) -> None:
         """:meth:`deintegrate` of a prepared frame from the blocks ``keys`` (sorted unique)."""
@@ -426,9 +444,12 @@ class TSDFVolume:
         weight: float = 1.0,
         old_color: Any = None,
         new_color: Any = None,
-    ) -> None:
+        old_blocks: Optional[np.ndarray] = None,
+    ) -> np.ndarray:
         """Swap a fused depth map for another of the same camera: the volume becomes exactly
         what ``deintegrate(old_depth, ...)`` then ``integrate(new_depth, ...)`` leaves.
+        ``old_blocks``: what fusing the old map returned (optional, see :meth:`integrate`);
+        returns the new map's blocks likewise.
 
         Why: when the two maps differ in a few pixels (a re-rendered view), most blocks
         would get back the sums they had. One pass (:func:`_kernels.replace_blocks`) adds
@@ -444,15 +465,13 @@ class TSDFVolume:
         d_new, _, _, _, c_new = self._prepare(new_depth, intrinsics, pose, weight, new_color)
         if d_old.shape != d_new.shape:
             raise ValueError(f"replace_depth: the two depth maps differ in size, {d_old.shape} and {d_new.shape}")
-        changed = d_old != d_new
         use_color = self._color_sum is not None
-        if use_color:
-            changed |= (c_old != c_new).any(axis=-1)
-        if not changed.any():
-            return  # the terms cancel everywhere
-        keys_old, keys_new = self._touched_keys(d_old, k, p), self._touched_keys(d_new, k, p)
-        keys = np.union1d(keys_old, keys_new)
-        roles = np.where(np.isin(keys, keys_old, assume_unique=True), 1, 0) + np.where(np.isin(keys, keys_new, assume_unique=True), 2, 0)
+        n_changed, sat = K_.changed_pixels_table(d_old, d_new, c_old, c_new, use_color)  # summed-area table
+        keys_old = self._touched_keys(d_old, k, p) if old_blocks is None else _block_list(old_blocks)
+        if n_changed == 0:
+            return keys_old  # the terms cancel everywhere
+        keys_new = self._touched_keys(d_new, k, p)
+        keys, roles = K_.merge_roles(keys_old, keys_new)
         key_list = keys.tolist()
         index = self._index
         slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
@@ -462,8 +481,6 @@ class TSDFVolume:
         keys, roles, slots = keys[keep], roles[keep], slots[keep]
         key_list = keys.tolist()
         new = self._allocate(keys, slots)
-        sat = np.zeros((changed.shape[0] + 1, changed.shape[1] + 1), dtype=np.int64)  # summed-area table
-        sat[1:, 1:] = changed.cumsum(0, dtype=np.int64).cumsum(1)
         if use_color:
             colors = (c_old, c_new, self._color_sum)
         else:
@@ -487,6 +504,7 @@ class TSDFVolume:
         dead = np.flatnonzero(visited & (stats[:, 2] == 0))
         if dead.size:  # blocks left without an observed voxel (new blocks no voxel landed in, too)
             self._release([key_list[i] for i in dead.tolist()], slots[dead])
+        return keys_new
 
     def _run_replace(self, slots: np.ndarray, roles: np.ndarray, d_old, d_new, colors, sat: np.ndarray,
                      k: np.ndarray, pose: np.ndarray, wq: int, use_color: bool) -> np.ndarray:
