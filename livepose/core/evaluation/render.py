@@ -24,7 +24,7 @@ from typing import Optional
 import numpy as np
 from numba import njit
 
-__all__ = ["MeshForRendering", "render_depth"]
+__all__ = ["MeshForRendering", "render_depth", "world_to_camera"]
 
 #: a triangle's part in front of z = _CLIP_Z (metres) decides the pixels it may cover
 _CLIP_Z = 1e-4
@@ -296,8 +296,29 @@ def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tu
         box, wanted = _pixels_table(pixels, h, w)
     if mesh.n_faces:
         _render(mesh.verts, mesh.faces, mesh.cell_start, mesh.cell_vstart, mesh.cell_lo, mesh.cell_hi, mesh.max_cell_verts,
-                np.ascontiguousarray(np.linalg.inv(pose)), np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
+                world_to_camera(pose), np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
     return out if pixels is None else out.reshape(-1)[pixels]
+
+
+_WORLD_TO_CAMERA: dict[bytes, np.ndarray] = {}
+
+
+def world_to_camera(pose: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(pose)`` (4, 4), remembered for the last few thousand poses (read only).
+
+    Why: the trim culls and renders the same unmoved views at every checkpoint, and a
+    4 x 4 inverse through LAPACK costs more than the rest of a culling test.
+    """
+    p = np.ascontiguousarray(pose, dtype=np.float64)
+    key = p.tobytes()
+    inv = _WORLD_TO_CAMERA.get(key)
+    if inv is None:
+        inv = np.ascontiguousarray(np.linalg.inv(p))
+        inv.setflags(write=False)
+        if len(_WORLD_TO_CAMERA) >= 8192:
+            _WORLD_TO_CAMERA.clear()
+        _WORLD_TO_CAMERA[key] = inv
+    return inv
 
 
 _ALL_PIXELS: dict[tuple[int, int], np.ndarray] = {}

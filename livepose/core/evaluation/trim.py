@@ -289,7 +289,9 @@ _ALL_FRACTION = 0.7
 
 
 def _cull(K: np.ndarray, pose: np.ndarray, hw: tuple[int, int], corners: np.ndarray, max_depth: float):
-    w2c = np.ascontiguousarray(np.linalg.inv(np.asarray(pose, dtype=np.float64)))
+    from livepose.core.evaluation.render import world_to_camera
+
+    w2c = world_to_camera(pose)
     return _cull_view(corners, w2c, np.ascontiguousarray(K, dtype=np.float64), int(hw[0]), int(hw[1]), float(max_depth),
                       _ALL_FRACTION)
 

@@ -401,6 +401,38 @@ def dense_chunk_from_sums(member_slots, places, tsdf_sum, weight_sum, block_size
 
 
 @njit(cache=True, nogil=True)
+def first_of_equal_rows(rows):
+    """Group the (N, 3) int64 ``rows`` by equal value: (the first row of each group, in
+    order of first occurrence; per row, its group's number in that order)."""
+    n = rows.shape[0]
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    table = np.full(size, -1, dtype=np.int64)  # -> the first row of a group
+    group = np.empty(n, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    n_groups = 0
+    for r in range(n):
+        a, b, c = rows[r, 0], rows[r, 1], rows[r, 2]
+        h = (a * -7046029254386353131) ^ (b * -4658895280553007687) ^ (c * 6364136223846793005)
+        h ^= (h >> 29) & 0x7FFFFFFFF
+        slot = h & (size - 1)
+        while True:
+            f = table[slot]
+            if f < 0:
+                table[slot] = r
+                group[r] = n_groups
+                first[n_groups] = r
+                n_groups += 1
+                break
+            if rows[f, 0] == a and rows[f, 1] == b and rows[f, 2] == c:
+                group[r] = group[f]
+                break
+            slot = (slot + 1) & (size - 1)
+    return first[:n_groups].copy(), group
+
+
+@njit(cache=True, nogil=True)
 def changed_pixels_table(depth_old, depth_new, color_old, color_new, use_color):
     """(number of pixels whose reading (or colour) differs, their (H + 1, W + 1) int64
     summed-area table) for :func:`replace_blocks`; one pass instead of numpy's five."""

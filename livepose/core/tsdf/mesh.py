@@ -132,9 +132,9 @@ def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
     The same rule as trimesh (positions rounded to ``trimesh.tol.merge`` digits, the
     referenced vertices grouped by equal rounded rows, kept in the order of their first
     occurrence), so ``vertices[mask]`` and ``inverse[faces]`` are exactly what
-    ``merge_vertices`` leaves; but the rows are grouped through one 64-bit hash instead
-    of trimesh's row-bytes sort. Every group is then checked for equal rows, and any hash
-    collision falls back to trimesh's own grouping: the result never depends on the hash.
+    ``merge_vertices`` leaves; but the rows are grouped in one compiled pass through a
+    hash table of the rounded rows (which compares whole rows, so a hash collision
+    only costs a probe), not by trimesh's row-bytes sort.
     """
     import trimesh
 
@@ -144,22 +144,8 @@ def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
     ref_rows = np.nonzero(referenced)[0]
     if len(ref_rows) == 0:
         return ref_rows, np.zeros(len(vertices), dtype=np.int64)
-    stacked = (vertices[ref_rows] * (10**digits)).round().astype(np.int64)
-    bits = stacked.view(np.uint64)
-    with np.errstate(over="ignore"):
-        key = splitmix64(splitmix64(splitmix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
-    # group equal keys (any sort will do: a group's first occurrence is its smallest index)
-    order = np.argsort(key)
-    sorted_keys = key[order]
-    new_group = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
-    first = np.minimum.reduceat(order, np.flatnonzero(new_group))
-    first_of = np.empty(len(key), dtype=np.int64)
-    first_of[order] = first[np.cumsum(new_group) - 1]  # per row: the first row with its key
-    keep = first_of == np.arange(len(key))
-    u = np.flatnonzero(keep)  # first occurrences, in order
-    i = (np.cumsum(keep) - 1)[first_of]
-    if not np.array_equal(stacked[u][i], stacked):  # a hash collision: trimesh's grouping
-        u, i = trimesh.grouping.unique_rows(stacked, keep_order=True)
+    stacked = np.ascontiguousarray((vertices[ref_rows] * (10**digits)).round().astype(np.int64))
+    u, i = K_.first_of_equal_rows(stacked)
     inverse = np.zeros(len(vertices), dtype=np.int64)
     inverse[ref_rows] = i
     return ref_rows[u], inverse

@@ -81,6 +81,24 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+_PROJECTIONS: dict[bytes, np.ndarray] = {}
+
+
+def _projection(k: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(3, 4) K @ world-to-camera of a checked frame, remembered for the last few thousand
+    (a frame is de-integrated with the pose it was fused with; the evaluation re-fuses
+    unmoved views at every checkpoint)."""
+    key = k.tobytes() + pose.tobytes()
+    out = _PROJECTIONS.get(key)
+    if out is None:
+        out = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
+        out.setflags(write=False)
+        if len(_PROJECTIONS) >= 8192:
+            _PROJECTIONS.clear()
+        _PROJECTIONS[key] = out
+    return out
+
+
 def _block_list(blocks: Any) -> np.ndarray:
     """A caller's ``blocks`` (what :meth:`TSDFVolume.integrate` returned) as (M,) int64."""
     b = np.asarray(blocks)
@@ -338,7 +356,7 @@ class TSDFVolume:
         return keys
 
     def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
-        projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
+        projection = _projection(k, pose)
         color_sum = self._color_sum if self._color_sum is not None else np.zeros((1, 1, 3), dtype=np.int32)
         use_color = self._color_sum is not None  # _prepare requires the (H, W, 3) image then (even H = 1)
         stats = np.zeros((slots.shape[0], 4), dtype=np.int64)
@@ -509,7 +527,7 @@ class TSDFVolume:
     def _run_replace(self, slots: np.ndarray, roles: np.ndarray, d_old, d_new, colors, sat: np.ndarray,
                      k: np.ndarray, pose: np.ndarray, wq: int, use_color: bool) -> np.ndarray:
         """:func:`_kernels.replace_blocks` over ``slots`` on the TSDF threads; (n, 5) stats."""
-        projection = np.ascontiguousarray(k @ np.linalg.inv(pose)[:3])
+        projection = _projection(k, pose)
         stats = np.zeros((slots.shape[0], 5), dtype=np.int64)
         c_old, c_new, color_sum = colors
 
