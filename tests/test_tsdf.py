@@ -636,3 +636,69 @@ def test_a_one_row_colour_frame_is_fused_with_its_colours_and_replaced_exactly(f
     ref.deintegrate(d1, k1, p, color=c1)
     ref.integrate(d2, k1, p, color=c2)
     assert_same_volume(vol, ref)
+
+
+def _sums_by_key(vol: TSDFVolume):
+    keys, slots = vol._sorted_slots()
+    colors = vol._color_sum[slots] if vol._color_sum is not None else None
+    return keys, vol._tsdf_sum[slots], vol._weight_sum[slots], colors
+
+
+@pytest.mark.parametrize("color,carve", [(True, False), (False, False), (False, True)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_move_frame_is_deintegrate_then_integrate_sum_for_sum(frames, color, carve, seed):
+    """The one-pass move (a camera at a corrected pose, or another map and camera) leaves
+    the very sums, weights, colours and blocks that deintegrate + integrate leave: small and
+    large pose changes, another frame's map, a lost patch, another image size; and the
+    blocks it returns are those integrate returns."""
+    rng = np.random.default_rng(seed)
+    vol = fuse(frames, [0, 2, 3], new_volume(block_size=4, color=color, carve_free_space=carve)) if color else \
+        new_volume(block_size=4, color=False, carve_free_space=carve)
+    if not color:
+        for i in (0, 2, 3):
+            vol.integrate(frames[i][0], K, frames[i][2])
+    ref = vol.copy()
+    d, c, p = frames[2]
+    cur = (d, K, p, c)
+    for step in range(5):
+        shift = np.eye(4)
+        shift[:3, 3] = rng.normal(0.0, [0.002, 0.05, 0.3, 0.02, 0.01][step], 3)
+        d2, c2, p2 = frames[[2, 2, 5, 2, 6][step]]
+        d2 = d2.copy()
+        if step == 3:
+            d2[5:25, 10:40] = 0  # a lost patch
+        k2 = K
+        if step == 4:  # another image size and camera
+            d2, c2 = d2[::2, ::2].copy(), c2[::2, ::2].copy()
+            k2 = K * np.array([[0.5], [0.5], [1.0]])
+        new = (d2, k2, shift @ p2, c2)
+        cols_old = dict(old_color=cur[3]) if color else {}
+        cols_new = dict(new_color=new[3]) if color else {}
+        blocks = vol.move_frame(cur[0], cur[1], cur[2], new[0], new[1], new[2], **cols_old, **cols_new)
+        ref.deintegrate(cur[0], cur[1], cur[2], color=cur[3] if color else None)
+        want = ref.integrate(new[0], new[1], new[2], color=new[3] if color else None)
+        np.testing.assert_array_equal(blocks, want)
+        for a, b in zip(_sums_by_key(vol), _sums_by_key(ref)):
+            if a is None:
+                assert b is None
+            else:
+                np.testing.assert_array_equal(a, b)
+        cur = new
+    mesh_a, mesh_b = vol.extract_mesh(), ref.extract_mesh()
+    np.testing.assert_array_equal(mesh_a.vertices, mesh_b.vertices)
+    np.testing.assert_array_equal(mesh_a.faces, mesh_b.faces)
+
+
+def test_a_refused_move_leaves_the_volume_unchanged(frames):
+    """Moving a frame that was never fused (a wrong old pose) raises, like deintegrate, and
+    changes no sum and no block."""
+    vol = fuse(frames, [0, 1], new_volume(block_size=4))
+    before = _sums_by_key(vol)
+    d, c, p = frames[3]
+    with pytest.raises(ValueError, match="move_frame: the old frame"):
+        vol.move_frame(d, K, p, d, K, p, old_color=c, new_color=c)
+    for a, b in zip(_sums_by_key(vol), before):
+        np.testing.assert_array_equal(a, b)
+    d0, c0, p0 = frames[0]
+    with pytest.raises(ValueError, match="blocks"):  # a block list that integrate() cannot have returned
+        vol.move_frame(d0, K, p0, d0, K, p0, old_color=c0, new_color=c0, old_blocks=np.zeros((2, 2)))

@@ -5,7 +5,7 @@ placed with its *current* pose estimate at t (not the final or the true pose), s
 reconstruction can only be asked to agree with the poses the SLAM system has issued so
 far. It is kept incrementally with the core TSDF engine: between checkpoints only frames
 whose pose changed are de-integrated (with the pose they were fused with) and
-re-integrated, and new frames are integrated; TSDF de-integration is the exact inverse
+re-integrated (in one pass, ``TSDFVolume.move_frame``), and new frames are integrated; TSDF de-integration is the exact inverse
 of integration, so this equals fusing from scratch (tests/test_live_gt.py).
 """
 
@@ -159,10 +159,16 @@ class LiveGroundTruth:
             elif not np.array_equal(cur, old):
                 moved.append(i)
         new = [i for i in target if i not in self.integrated]
-        for i in sorted(lost + moved):
+        for i in sorted(lost):
             depth, K = self.depth_and_intrinsics(i)
             self.volume.deintegrate(depth, K, self.integrated.pop(i), blocks=self._blocks.pop(i, None))
-        for i in sorted(moved + new):
+        for i in sorted(moved):  # de-integration at the old pose and integration at the new, in one pass
+            depth, K = self.depth_and_intrinsics(i)
+            pose = target[i].copy()
+            self._blocks[i] = self.volume.move_frame(depth, K, self.integrated[i], depth, K, pose,
+                                                     old_blocks=self._blocks.pop(i, None))
+            self.integrated[i] = pose
+        for i in sorted(new):
             depth, K = self.depth_and_intrinsics(i)
             pose = target[i].copy()
             self._blocks[i] = self.volume.integrate(depth, K, pose)

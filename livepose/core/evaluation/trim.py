@@ -504,6 +504,8 @@ class MeshTrimmer:
             if old is not None and old[2].any() and depth.any() and np.array_equal(old[1], P) and np.array_equal(old[0], K):
                 # the same as below; re-meshes only what changed
                 self._blocks[key] = vol.replace_depth(old[2], depth, K, P, old_blocks=blocks)
+            elif old is not None and old[2].any() and depth.any():  # a moved camera: one pass
+                self._blocks[key] = vol.move_frame(old[2], old[0], old[1], depth, K, P, old_blocks=blocks)
             else:
                 if old is not None and old[2].any():
                     vol.deintegrate(old[2], old[0], old[1], blocks=blocks)

@@ -626,3 +626,114 @@ def replace_blocks(
         stats[j, 2] = alive
         stats[j, 3] = overflow
         stats[j, 4] = 1
+
+
+@njit(cache=True, nogil=True)
+def move_blocks(
+    stats,
+    start,
+    stop,
+    slots,
+    roles,
+    block_coords,
+    tsdf_sum,
+    weight_sum,
+    color_sum,
+    depth_old,
+    depth_new,
+    color_old,
+    color_new,
+    use_color,
+    projection_old,
+    projection_new,
+    voxel_size,
+    block_size,
+    trunc,
+    max_depth,
+    weight_q,
+):
+    """Remove one frame and add another (a moved camera: its map seen from the old and the
+    new pose) in the blocks ``slots[start:stop]``, in one pass.
+
+    The same sums as :func:`update_blocks` removing ``depth_old`` seen through
+    ``projection_old`` (3, 4) from the blocks whose ``roles`` bit 1 is set, then adding
+    ``depth_new`` through ``projection_new`` to those with bit 2: each voxel gets both
+    terms in wrapping int32 arithmetic, which equals the two calls. Why: a bundle update
+    moves hundreds of the evaluation's frames, whose old and new blocks are mostly the
+    same; one visit per block instead of two. ``weight_q`` < 0 undoes a call.
+    ``stats`` (n, 4) as :func:`update_blocks` (a weight below 0 is counted after the
+    removal, before the addition, as :meth:`TSDFVolume.deintegrate` checks it).
+    """
+    H0, W0 = depth_old.shape
+    H1, W1 = depth_new.shape
+    n = slots.shape[0]
+    inv_trunc = 1.0 / trunc
+    B = block_size
+    Po = projection_old
+    Pn = projection_new
+    wq32 = np.int32(weight_q)
+    for j in range(start, min(stop, n)):
+        s = slots[j]
+        role = roles[j]
+        use_old = (role & 1) != 0
+        use_new = (role & 2) != 0
+        ox = block_coords[s, 0] * B
+        oy = block_coords[s, 1] * B
+        oz = block_coords[s, 2] * B
+        updated = 0
+        negative = 0
+        overflow = 0
+        for lx in range(B):
+            X = (ox + lx) * voxel_size
+            for ly in range(B):
+                Y = (oy + ly) * voxel_size
+                cuo = Po[0, 0] * X + Po[0, 1] * Y + Po[0, 3]
+                cvo = Po[1, 0] * X + Po[1, 1] * Y + Po[1, 3]
+                czo = Po[2, 0] * X + Po[2, 1] * Y + Po[2, 3]
+                cun = Pn[0, 0] * X + Pn[0, 1] * Y + Pn[0, 3]
+                cvn = Pn[1, 0] * X + Pn[1, 1] * Y + Pn[1, 3]
+                czn = Pn[2, 0] * X + Pn[2, 1] * Y + Pn[2, 3]
+                row = (lx * B + ly) * B
+                for lz in range(B):
+                    Z = (oz + lz) * voxel_size
+                    ok_old = False
+                    dq_old = np.int32(0)
+                    pxo = pyo = np.int64(0)
+                    if use_old:
+                        seen, z, pxo, pyo = _voxel_pixel(Po, cuo, cvo, czo, Z, H0, W0)
+                        if seen:
+                            ok_old, dq_old = _voxel_term(depth_old[pyo, pxo], z, trunc, inv_trunc, max_depth)
+                    ok_new = False
+                    dq_new = np.int32(0)
+                    pxn = pyn = np.int64(0)
+                    if use_new:
+                        seen, z, pxn, pyn = _voxel_pixel(Pn, cun, cvn, czn, Z, H1, W1)
+                        if seen:
+                            ok_new, dq_new = _voxel_term(depth_new[pyn, pxn], z, trunc, inv_trunc, max_depth)
+                    if not (ok_old or ok_new):
+                        continue
+                    idx = row + lz
+                    w_new = np.int64(weight_sum[s, idx])
+                    if ok_old:
+                        tsdf_sum[s, idx] -= wq32 * dq_old
+                        w_new -= wq32
+                        if w_new < 0:
+                            negative += 1
+                    if ok_new:
+                        tsdf_sum[s, idx] += wq32 * dq_new
+                        w_new += wq32
+                        if w_new > MAX_WEIGHT_Q:
+                            overflow += 1
+                    weight_sum[s, idx] = w_new
+                    if use_color:
+                        for ch in range(3):
+                            if ok_new:
+                                color_sum[s, idx, ch] += wq32 * np.int32(color_new[pyn, pxn, ch])
+                            if ok_old:
+                                color_sum[s, idx, ch] -= wq32 * np.int32(color_old[pyo, pxo, ch])
+                    updated += 1
+        alive = _observed_count(weight_sum, s)
+        stats[j, 0] = updated
+        stats[j, 1] = negative
+        stats[j, 2] = alive
+        stats[j, 3] = overflow

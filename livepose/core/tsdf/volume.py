@@ -524,6 +524,77 @@ class TSDFVolume:
             self._release([key_list[i] for i in dead.tolist()], slots[dead])
         return keys_new
 
+    def move_frame(
+        self,
+        old_depth: Any,
+        old_intrinsics: Any,
+        old_pose: Any,
+        new_depth: Any,
+        new_intrinsics: Any,
+        new_pose: Any,
+        weight: float = 1.0,
+        old_color: Any = None,
+        new_color: Any = None,
+        old_blocks: Optional[np.ndarray] = None,
+    ) -> np.ndarray:
+        """Replace a fused frame by another, typically the same camera at a corrected pose:
+        the volume becomes exactly what ``deintegrate(old_depth, old_intrinsics, old_pose)``
+        then ``integrate(new_depth, new_intrinsics, new_pose)`` leaves.
+
+        Why: after a bundle update the evaluation moves hundreds of frames; their old and
+        new blocks are mostly the same, and one pass (:func:`_kernels.move_blocks`) visits
+        each once. ``old_blocks``: what fusing the old frame returned (optional, see
+        :meth:`integrate`); returns the new frame's blocks likewise. Raises ``ValueError``
+        like :meth:`deintegrate` / :meth:`integrate`, leaving the volume unchanged.
+        """
+        d_old, k_old, p_old, wq, c_old = self._prepare(old_depth, old_intrinsics, old_pose, weight, old_color)
+        d_new, k_new, p_new, _, c_new = self._prepare(new_depth, new_intrinsics, new_pose, weight, new_color)
+        keys_old = self._touched_keys(d_old, k_old, p_old) if old_blocks is None else _block_list(old_blocks)
+        keys_new = self._touched_keys(d_new, k_new, p_new)
+        keys, roles = K_.merge_roles(keys_old, keys_new)
+        if keys.size == 0:
+            return keys_new
+        key_list = keys.tolist()
+        index = self._index
+        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
+        roles[slots < 0] &= 2  # an absent block holds no term of the old frame
+        keep = roles > 0
+        keys, roles, slots = keys[keep], roles[keep], slots[keep]
+        key_list = keys.tolist()
+        self._mark_dirty(keys)
+        new = self._allocate(keys, slots)
+        use_color = self._color_sum is not None
+        color_sum = self._color_sum if use_color else np.zeros((1, 1, 3), dtype=np.int32)
+        proj_old, proj_new = _projection(k_old, p_old), _projection(k_new, p_new)
+        stats = np.zeros((slots.shape[0], 4), dtype=np.int64)
+
+        def run(wq_: int) -> None:
+            def job(start: int, stop: int) -> None:
+                K_.move_blocks(stats, start, stop, slots, roles, self._coords, self._tsdf_sum, self._weight_sum, color_sum,
+                               d_old, d_new, c_old, c_new, use_color, proj_old, proj_new, self.voxel_size, self.block_size,
+                               self.trunc, self.max_depth, wq_)
+
+            _run_chunked(job, slots.shape[0])
+
+        run(wq)
+        bad_negative, bad_overflow = int(stats[:, 1].sum()), int(stats[:, 3].sum())
+        if bad_negative or bad_overflow:
+            run(-wq)  # integer sums: this restores the state exactly
+            self._release_empty(key_list, slots, new)
+            if bad_negative:
+                raise ValueError(
+                    "move_frame: the old frame (depth, intrinsics, pose, weight) was not integrated into this volume; "
+                    f"{bad_negative} voxel weights would become negative. Pass the pose it was integrated with."
+                )
+            raise ValueError(
+                f"move_frame: {bad_overflow} voxels would pass the maximum accumulated weight "
+                f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
+            )
+        dead = np.flatnonzero(stats[:, 2] == 0)
+        if dead.size:  # blocks left without an observed voxel (new blocks no voxel landed in, too)
+            self._release([key_list[i] for i in dead.tolist()], slots[dead])
+        return keys_new
+
     def _run_replace(self, slots: np.ndarray, roles: np.ndarray, d_old, d_new, colors, sat: np.ndarray,
                      k: np.ndarray, pose: np.ndarray, wq: int, use_color: bool) -> np.ndarray:
         """:func:`_kernels.replace_blocks` over ``slots`` on the TSDF threads; (n, 5) stats."""
