@@ -95,3 +95,23 @@ def test_a_mesh_with_non_finite_or_dangling_vertices_is_a_clear_error():
     MeshForRendering(v, np.array([[0, 1, 2]]))  # an unused non-finite vertex is harmless
     with pytest.raises(ValueError, match="faces refer to vertices 0..7, but there are 4 vertices"):
         MeshForRendering(v, np.array([[0, 1, 7]]))
+
+
+def test_pixel_lists_outside_the_image_are_refused():
+    """A flat pixel index below 0 or past the image is an error naming the valid range (the
+    compiled renderer would otherwise write outside its buffers); an empty list renders nothing."""
+    prepared = MeshForRendering(*_flat_tri())
+    with pytest.raises(ValueError, match=r"flat indices 0\.\.4799 of the 60x80 image"):
+        render_depth(prepared, K, np.eye(4), HW, np.array([5, 4800]))
+    with pytest.raises(ValueError, match="flat indices"):
+        render_depth(prepared, K, np.eye(4), HW, np.array([-1]))
+    with pytest.raises(ValueError, match="flat indices"):
+        render_depth(prepared, K, np.eye(4), HW, np.array([[1, 2]]))
+    assert render_depth(prepared, K, np.eye(4), HW, np.zeros(0, np.int64)).shape == (0,)
+    full = render_depth(prepared, K, np.eye(4), HW)
+    pix = np.array([0, 2430, 2431, 4799])
+    np.testing.assert_array_equal(render_depth(prepared, K, np.eye(4), HW, pix), full.reshape(-1)[pix])
+
+
+def _flat_tri():
+    return np.array([[-1.0, -1.0, 2.0], [1.0, -1.0, 2.0], [0.0, 1.0, 2.0]]), np.array([[0, 1, 2]])

@@ -203,7 +203,7 @@ class MeshForRendering:
     a 135x90 view, 0.2 ms for a strip of 80 pixels).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell_m: float = 0.25) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell_m: float = 0.35) -> None:
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
         if len(f) and (f.min() < 0 or f.max() >= len(v)):
@@ -291,9 +291,9 @@ def render_depth(mesh: MeshForRendering, K: np.ndarray, pose: np.ndarray, hw: tu
         box, wanted = np.array([0, h, 0, w], dtype=np.int64), _all_pixels_table(h, w)
     else:
         pixels = np.asarray(pixels, dtype=np.int64)
-        if pixels.ndim != 1 or pixels.min() < 0 or pixels.max() >= h * w:
+        box, wanted = _pixels_table(pixels.reshape(-1), h, w)
+        if pixels.ndim != 1 or box[0] < 0:
             raise ValueError(f"render_depth: pixels must be flat indices 0..{h * w - 1} of the {h}x{w} image")
-        box, wanted = _pixels_table(pixels, h, w)
     if mesh.n_faces:
         _render(mesh.verts, mesh.faces, mesh.cell_start, mesh.cell_vstart, mesh.cell_lo, mesh.cell_hi, mesh.max_cell_verts,
                 world_to_camera(pose), np.ascontiguousarray(K, dtype=np.float64), h, w, box, wanted, out)
@@ -340,10 +340,13 @@ def _all_pixels_table(h: int, w: int) -> np.ndarray:
 @njit(cache=True, nogil=True)
 def _pixels_table(pixels, h, w):
     """(rows r0, r1 and columns c0, c1 that hold the flat ``pixels``, (h + 1, w + 1) int32
-    summed-area table of them) for :func:`_render`."""
+    summed-area table of them) for :func:`_render`; box[0] = -1 when a pixel is outside the image."""
     mask = np.zeros((h, w), dtype=np.int32)
     r0, r1, c0, c1 = h, 0, w, 0
     for i in range(pixels.shape[0]):
+        if pixels[i] < 0 or pixels[i] >= h * w:  # refused by the caller (box[0] = -1)
+            box = np.full(4, -1, dtype=np.int64)
+            return box, mask[:0, :0].copy()
         r = pixels[i] // w
         c = pixels[i] - r * w
         mask[r, c] = 1
