@@ -128,13 +128,11 @@ class LiveGroundTruth:
 
     def target_poses(self, t: int, poses: np.ndarray) -> dict[int, np.ndarray]:
         """frame -> current pose for the selected frames up to t whose pose is valid."""
-        out = {}
-        for i in selected_frames(t, self.stride, len(self.dataset)):
-            if i < len(poses):
-                p = np.asarray(poses[i], dtype=np.float64)
-                if np.all(np.isfinite(p)):
-                    out[int(i)] = p
-        return out
+        sel = selected_frames(t, self.stride, len(self.dataset))
+        sel = sel[sel < len(poses)]
+        chosen = np.asarray(poses, dtype=np.float64)[sel]  # (n, 4, 4)
+        valid = np.isfinite(chosen).all(axis=(1, 2))
+        return {int(i): p for i, p in zip(sel[valid].tolist(), chosen[valid])}
 
     # ------------------------------------------------------------------ update
 
@@ -156,7 +154,7 @@ class LiveGroundTruth:
             cur = target.get(i)
             if cur is None:
                 lost.append(i)
-            elif not np.array_equal(cur, old):
+            elif cur.tobytes() != old.tobytes():  # bit for bit (both finite float64 (4, 4))
                 moved.append(i)
         new = [i for i in target if i not in self.integrated]
         for i in sorted(lost):

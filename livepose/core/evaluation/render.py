@@ -222,16 +222,35 @@ class MeshForRendering:
             self.cell_lo = self.cell_hi = np.zeros((0, 3))
             self.max_cell_verts = 0
             return
-        cell = np.floor(v[f[:, 0]] / cell_m).astype(np.int64)
-        cell -= cell.min(axis=0)
-        dims = cell.max(axis=0) + 1
-        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        key = _face_cell_keys(v, f, float(cell_m))
         order = np.argsort(key, kind="stable")
         key = key[order]
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
         self.cell_start = np.r_[starts, len(key)].astype(np.int64)
         self.verts, self.faces, self.cell_vstart, self.cell_lo, self.cell_hi = _group(v, f, order, self.cell_start)
         self.max_cell_verts = int(np.diff(self.cell_vstart).max())
+
+
+@njit(cache=True, nogil=True)
+def _face_cell_keys(v, f, cell_m):
+    """(F,) int64: the ``cell_m`` cell of each face's first corner, numbered x, then y, then z
+    from the mesh's lowest cell (one pass; numpy's (F, 3) column reductions cost 8 ms a mesh)."""
+    n = f.shape[0]
+    cells = np.empty((n, 3), dtype=np.int64)
+    lo = np.full(3, np.iinfo(np.int64).max, dtype=np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, dtype=np.int64)
+    for i in range(n):
+        for a in range(3):
+            c = np.int64(np.floor(v[f[i, 0], a] / cell_m))
+            cells[i, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    d1 = hi[1] - lo[1] + 1
+    d2 = hi[2] - lo[2] + 1
+    key = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        key[i] = ((cells[i, 0] - lo[0]) * d1 + (cells[i, 1] - lo[1])) * d2 + (cells[i, 2] - lo[2])
+    return key
 
 
 @njit(cache=True, nogil=True)

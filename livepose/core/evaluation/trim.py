@@ -186,22 +186,60 @@ def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np
     oa = np.argsort(ka) if old_order is None else old_order
     ob = np.argsort(kb) if new_order is None else new_order
     gone_old, gone_new = _not_in_other(ka, oa, kb, ob)
-    tris = []
-    for mesh, gone in ((old, gone_old), (new, gone_new)):
-        if gone.any():
-            tris.append(np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[gone]])
-    if not tris:
+    if not (gone_old.any() or gone_new.any()):
         return np.zeros((0, 2, 3))
-    t = np.concatenate(tris)  # (T, 3, 3)
-    cell = np.floor(t[:, 0] / cell_m).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    group = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    order = np.argsort(group, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(group[order]) != 0])
-    lo = np.minimum.reduceat(t.min(axis=1)[order], starts, axis=0)
-    hi = np.maximum.reduceat(t.max(axis=1)[order], starts, axis=0)
-    return np.stack([lo, hi], axis=1)
+    return _boxes_of_faces(np.ascontiguousarray(old.vertices, dtype=np.float64), np.ascontiguousarray(old.faces, dtype=np.int64),
+                           gone_old, np.ascontiguousarray(new.vertices, dtype=np.float64),
+                           np.ascontiguousarray(new.faces, dtype=np.int64), gone_new, float(cell_m))
+
+
+@njit(cache=True, nogil=True)
+def _boxes_of_faces(v_old, f_old, gone_old, v_new, f_new, gone_new, cell_m):
+    """(N, 2, 3) min/max corners of the gone faces of both meshes, grouped by the ``cell_m``
+    cell of each face's first corner (cells in x, y, z order)."""
+    n = int(gone_old.sum() + gone_new.sum())
+    corners = np.empty((n, 3, 3))
+    t = 0
+    for m in range(2):
+        v, f, gone = (v_old, f_old, gone_old) if m == 0 else (v_new, f_new, gone_new)
+        for i in range(f.shape[0]):
+            if gone[i]:
+                for j in range(3):
+                    for a in range(3):
+                        corners[t, j, a] = v[f[i, j], a]
+                t += 1
+    cells = np.empty((n, 3), dtype=np.int64)
+    lo = np.full(3, np.iinfo(np.int64).max, dtype=np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, dtype=np.int64)
+    for i in range(n):
+        for a in range(3):
+            c = np.int64(np.floor(corners[i, 0, a] / cell_m))
+            cells[i, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    group = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        group[i] = ((cells[i, 0] - lo[0]) * (hi[1] - lo[1] + 1) + (cells[i, 1] - lo[1])) * (hi[2] - lo[2] + 1) + (cells[i, 2] - lo[2])
+    order = np.argsort(group, kind="mergesort")
+    n_boxes = 0
+    for r in range(n):
+        if r == 0 or group[order[r]] != group[order[r - 1]]:
+            n_boxes += 1
+    boxes = np.empty((n_boxes, 2, 3))
+    b = -1
+    for r in range(n):
+        i = order[r]
+        if r == 0 or group[i] != group[order[r - 1]]:
+            b += 1
+            for a in range(3):
+                boxes[b, 0, a] = np.inf
+                boxes[b, 1, a] = -np.inf
+        for j in range(3):
+            for a in range(3):
+                x = corners[i, j, a]
+                boxes[b, 0, a] = min(boxes[b, 0, a], x)
+                boxes[b, 1, a] = max(boxes[b, 1, a], x)
+    return boxes
 
 
 @njit(cache=True, nogil=True)
@@ -344,6 +382,13 @@ def cull_views(cameras: Sequence[Camera], boxes: np.ndarray, max_depth: float) -
     return out
 
 
+def _same(a: np.ndarray, b: Any) -> bool:
+    """Whether two float64 arrays hold the same values, bit for bit (a pose, intrinsics, a
+    depth map): ``np.array_equal`` costs more than the comparison on these small arrays."""
+    b = np.asarray(b, dtype=np.float64) if not isinstance(b, np.ndarray) or b.dtype != a.dtype else b
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
 class MeshTrimmer:
     """Render-and-refuse trimming with the evaluation's TSDF parameters.
 
@@ -464,7 +509,7 @@ class MeshTrimmer:
         for k in sorted(views):
             K, P, hw = views[k]
             old = fused.get(k)
-            if old is None or boxes is None or not (np.array_equal(old[1], P) and np.array_equal(old[0], K) and old[2].shape == tuple(hw)):
+            if old is None or boxes is None or not (_same(old[1], P) and _same(old[0], K) and old[2].shape == tuple(hw)):
                 keys.append(k)
                 pixels.append(None)
             else:
@@ -498,10 +543,11 @@ class MeshTrimmer:
             r1 = time.perf_counter()
             render_s += r1 - r0
             old = fused.get(key)
-            if old is not None and np.array_equal(old[1], P) and np.array_equal(old[0], K) and np.array_equal(old[2], depth):
+            same_camera = old is not None and _same(old[1], P) and _same(old[0], K)
+            if same_camera and _same(old[2], depth):
                 continue
             blocks = self._blocks.pop(key, None)
-            if old is not None and old[2].any() and depth.any() and np.array_equal(old[1], P) and np.array_equal(old[0], K):
+            if same_camera and old[2].any() and depth.any():
                 # the same as below; re-meshes only what changed
                 self._blocks[key] = vol.replace_depth(old[2], depth, K, P, old_blocks=blocks)
             elif old is not None and old[2].any() and depth.any():  # a moved camera: one pass
