@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs every livepose benchmark and keeps what each printed in benchmarks/results/<date>/.
 # Usage: bash benchmarks/run_all.sh   (from the project root, after `make setup`)
-# Needs ../shared (the hololens sample) beside the project. Takes ~4 minutes on 2 idle cores.
+# Needs ../shared (the hololens sample) beside the project. Takes ~6 minutes on 2 idle cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LP=${LP:-.venv/bin/livepose}
