@@ -700,5 +700,30 @@ def test_a_refused_move_leaves_the_volume_unchanged(frames):
     for a, b in zip(_sums_by_key(vol), before):
         np.testing.assert_array_equal(a, b)
     d0, c0, p0 = frames[0]
-    with pytest.raises(ValueError, match="blocks"):  # a block list that integrate() cannot have returned
+    with pytest.raises(ValueError, match="blocks: expected the sorted unique"):  # a block list that integrate() cannot have returned
         vol.move_frame(d0, K, p0, d0, K, p0, old_color=c0, new_color=c0, old_blocks=np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("bad", ["duplicate", "unsorted", "negative"])
+def test_a_block_list_integrate_cannot_have_returned_is_refused_and_changes_nothing(frames, bad):
+    """``blocks=`` / ``old_blocks=`` must be what integrate returned (sorted, unique, >= 0):
+    a repeated key once fused a block twice and crashed half-way (KeyError, a slot leaked),
+    an unsorted list made move_frame's merge give blocks wrong roles (silently wrong sums)."""
+    d0, c0, p0 = frames[0]
+    d1, c1, p1 = frames[1]
+    vol = new_volume(block_size=4)
+    blocks = vol.integrate(d0, K, p0, color=c0)
+    wrong = {"duplicate": np.sort(np.r_[blocks, blocks[:5]]), "unsorted": blocks[::-1].copy(),
+             "negative": np.r_[-5, blocks]}[bad]
+    before = _sums_by_key(vol)
+    calls = [
+        lambda: vol.integrate(d0, K, p0, color=c0, blocks=wrong),
+        lambda: vol.deintegrate(d0, K, p0, color=c0, blocks=wrong),
+        lambda: vol.replace_depth(d0, d0 * np.float32(0.9), K, p0, old_color=c0, new_color=c0, old_blocks=wrong),
+        lambda: vol.move_frame(d0, K, p0, d1, K, p1, old_color=c0, new_color=c1, old_blocks=wrong),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match="blocks: expected the sorted unique"):
+            call()
+        for a, b in zip(_sums_by_key(vol), before):
+            np.testing.assert_array_equal(a, b)

@@ -100,10 +100,18 @@ def _projection(k: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 
 def _block_list(blocks: Any) -> np.ndarray:
-    """A caller's ``blocks`` (what :meth:`TSDFVolume.integrate` returned) as (M,) int64."""
+    """A caller's ``blocks`` (what :meth:`TSDFVolume.integrate` returned) as (M,) int64.
+
+    Refused unless sorted, unique and >= 0, as integrate returns them: the updates count on
+    it (a repeated key fused its block twice, an unsorted list gave blocks the wrong role in
+    move_frame's merge); checked in O(M), before anything changes.
+    """
     b = np.asarray(blocks)
+    expected = "blocks: expected the sorted unique (M,) int64 keys >= 0 that integrate() returned"
     if b.ndim != 1 or b.dtype != np.int64:
-        raise ValueError(f"blocks: expected the (M,) int64 keys integrate() returned, got {b.dtype} {tuple(b.shape)}")
+        raise ValueError(f"{expected}, got {b.dtype} {tuple(b.shape)}")
+    if b.size and (b[0] < 0 or not (b[1:] > b[:-1]).all()):
+        raise ValueError(f"{expected}, got {len(b)} keys that are not sorted, unique and >= 0")
     return b
 
 
