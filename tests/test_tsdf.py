@@ -727,3 +727,25 @@ def test_a_block_list_integrate_cannot_have_returned_is_refused_and_changes_noth
             call()
         for a, b in zip(_sums_by_key(vol), before):
             np.testing.assert_array_equal(a, b)
+
+
+def test_the_block_lists_handed_out_and_taken_back_cannot_alter_the_incremental_mesh(frames):
+    """The keys integrate / move_frame / replace_depth return were the very array the volume
+    kept as "touched since the last mesh": a caller writing into it (or into a list it passed
+    as blocks=) made the next incremental mesh skip changed chunks. They are read-only now,
+    and a caller's list is copied."""
+    from livepose.core.tsdf.mesh import extract_mesh
+
+    (d0, c0, p0), (d1, c1, p1), (d2, c2, p2) = frames[0], frames[1], frames[2]
+    vol = new_volume(block_size=4)
+    mine = vol.integrate(d0, K, p0, color=c0).copy()  # a writable list of the caller's
+    vol.extract_mesh()
+    handed = [vol.integrate(d1, K, p1, color=c1)]
+    vol.deintegrate(d0, K, p0, color=c0, blocks=mine)
+    mine[:] = mine[0]
+    handed.append(vol.move_frame(d1, K, p1, d2, K, p2, old_color=c1, new_color=c2, old_blocks=handed[0]))
+    handed.append(vol.replace_depth(d2, d2 * np.float32(0.95), K, p2, old_color=c2, new_color=c2, old_blocks=handed[1]))
+    for keys in handed:
+        with pytest.raises(ValueError, match="read-only"):
+            keys[:] = keys[0]
+    assert_same_mesh(vol.extract_mesh(), extract_mesh(vol, incremental=False))

@@ -104,7 +104,8 @@ def _block_list(blocks: Any) -> np.ndarray:
 
     Refused unless sorted, unique and >= 0, as integrate returns them: the updates count on
     it (a repeated key fused its block twice, an unsorted list gave blocks the wrong role in
-    move_frame's merge); checked in O(M), before anything changes.
+    move_frame's merge); checked in O(M), before anything changes. Returned read-only
+    (a writable list is copied first): the volume keeps it among the keys to re-mesh.
     """
     b = np.asarray(blocks)
     expected = "blocks: expected the sorted unique (M,) int64 keys >= 0 that integrate() returned"
@@ -112,6 +113,9 @@ def _block_list(blocks: Any) -> np.ndarray:
         raise ValueError(f"{expected}, got {b.dtype} {tuple(b.shape)}")
     if b.size and (b[0] < 0 or not (b[1:] > b[:-1]).all()):
         raise ValueError(f"{expected}, got {len(b)} keys that are not sorted, unique and >= 0")
+    if b.flags.writeable:  # a caller's own list: copied, since the volume keeps it (dirty keys, the return value)
+        b = b.copy()
+        b.setflags(write=False)
     return b
 
 
@@ -361,6 +365,7 @@ class TSDFVolume:
                 depth, k, pose, self.voxel_size, self.block_size, self.trunc, self.max_depth, stride, step, n_max
             )
             keys = np.unique(np.concatenate([keys, rays[rays >= 0]]))
+        keys.setflags(write=False)  # handed out by integrate & co. and kept as dirty keys: nobody may write into it
         return keys
 
     def _run(self, slots: np.ndarray, d, k, pose, c, wq: int) -> np.ndarray:
@@ -392,7 +397,7 @@ class TSDFVolume:
             blocks: what an earlier call with this depth, intrinsics and pose returned (see
                 below), to skip finding them again; anything else breaks exact de-integration.
         Returns:
-            (M,) int64 sorted keys of the blocks this frame writes to, a function of depth,
+            (M,) int64 sorted keys (read-only) of the blocks this frame writes to, a function of depth,
             intrinsics and pose alone. A caller that keeps fused frames (the evaluation)
             passes them back as ``blocks`` to the :meth:`deintegrate` of the same frame.
         """
