@@ -224,3 +224,32 @@ def test_rays_of_some_pixels_are_those_rows_of_all_rays():
         full = camera_rays(K, P, (48, 64))
         pix = np.sort(rng.choice(48 * 64, int(rng.integers(1, 48 * 64)), replace=False))
         assert np.array_equal(camera_rays(K, P, (48, 64), pix), full[pix])
+
+
+def test_changed_boxes_refuses_keys_or_orders_that_do_not_fit_the_meshes():
+    """changed_boxes' compiled passes index the faces with the keys' positions and the keys
+    with the orders, unchecked (numba does not bounds-check): keys of another mesh, or an
+    order with an index outside the keys, once read and wrote outside the arrays; now a
+    ValueError names the argument."""
+    from livepose.core.evaluation.trim import changed_boxes, triangle_keys
+
+    room = room_mesh()
+    grown = trimesh.util.concatenate([room, _box((0.3, 0.6, 1.4), 0.2)])
+    kr, kg = triangle_keys(room), triangle_keys(grown)
+    with pytest.raises(ValueError, match="old_keys"):
+        changed_boxes(room, grown, old_keys=kg, new_keys=kg)  # keys of another (larger) mesh
+    with pytest.raises(ValueError, match="new_keys"):
+        changed_boxes(room, grown, old_keys=kr, new_keys=kr)
+    bad_order = np.argsort(kr)
+    bad_order[0] = len(kr) + 10**6
+    with pytest.raises(ValueError, match="old_order"):
+        changed_boxes(room, grown, old_keys=kr, new_keys=kg, old_order=bad_order)
+    with pytest.raises(ValueError, match="new_order"):
+        changed_boxes(room, grown, old_keys=kr, new_keys=kg, new_order=np.argsort(kg)[:-1])
+    faces = np.asarray(grown.faces).copy()
+    faces[3, 1] = len(grown.vertices) + 7
+    broken = trimesh.Trimesh(np.asarray(grown.vertices), faces, process=False, validate=False)
+    with pytest.raises(ValueError, match="vertices"):
+        changed_boxes(room, broken, old_keys=kr, new_keys=kg)
+    np.testing.assert_array_equal(changed_boxes(room, grown, old_keys=kr, new_keys=kg, old_order=np.argsort(kr),
+                                                new_order=np.argsort(kg)), changed_boxes(room, grown))

@@ -181,16 +181,31 @@ def changed_boxes(old: Any, new: Any, cell_m: float = 0.5, old_keys: Optional[np
     of the meshes when already known, ``*_order``: their ``np.argsort`` (a trimmer
     keeps both from the last checkpoint, so each mesh's keys are sorted once).
     """
-    ka = triangle_keys(old) if old_keys is None else old_keys
-    kb = triangle_keys(new) if new_keys is None else new_keys
-    oa = np.argsort(ka) if old_order is None else old_order
-    ob = np.argsort(kb) if new_order is None else new_order
+    ka = triangle_keys(old) if old_keys is None else np.asarray(old_keys, dtype=np.uint64)
+    kb = triangle_keys(new) if new_keys is None else np.asarray(new_keys, dtype=np.uint64)
+    f_old = np.ascontiguousarray(old.faces, dtype=np.int64).reshape(-1, 3)
+    f_new = np.ascontiguousarray(new.faces, dtype=np.int64).reshape(-1, 3)
+    v_old = np.ascontiguousarray(old.vertices, dtype=np.float64).reshape(-1, 3)
+    v_new = np.ascontiguousarray(new.vertices, dtype=np.float64).reshape(-1, 3)
+    # the compiled passes below index with these unchecked (numba does not bounds-check)
+    for name, keys, faces in (("old_keys", ka, f_old), ("new_keys", kb, f_new)):
+        if keys.shape != (len(faces),):
+            raise ValueError(f"changed_boxes: {name} must hold one key per face of its mesh ({len(faces)}), "
+                             f"got shape {keys.shape}: keys of another mesh?")
+    oa = np.argsort(ka) if old_order is None else np.asarray(old_order, dtype=np.int64)
+    ob = np.argsort(kb) if new_order is None else np.asarray(new_order, dtype=np.int64)
+    for name, order, keys in (("old_order", oa, ka), ("new_order", ob, kb)):
+        if order.shape != keys.shape or (len(order) and (order.min() < 0 or order.max() >= len(keys))):
+            raise ValueError(f"changed_boxes: {name} must be the argsort of its {len(keys)} keys, got "
+                             f"shape {order.shape}" + (f", values {order.min()}..{order.max()}" if len(order) else ""))
     gone_old, gone_new = _not_in_other(ka, oa, kb, ob)
     if not (gone_old.any() or gone_new.any()):
         return np.zeros((0, 2, 3))
-    return _boxes_of_faces(np.ascontiguousarray(old.vertices, dtype=np.float64), np.ascontiguousarray(old.faces, dtype=np.int64),
-                           gone_old, np.ascontiguousarray(new.vertices, dtype=np.float64),
-                           np.ascontiguousarray(new.faces, dtype=np.int64), gone_new, float(cell_m))
+    for which, v, f in (("old", v_old, f_old), ("new", v_new, f_new)):
+        if len(f) and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"changed_boxes: the {which} mesh's faces refer to vertices {int(f.min())}..{int(f.max())}, "
+                             f"but it has {len(v)} vertices")
+    return _boxes_of_faces(v_old, f_old, gone_old, v_new, f_new, gone_new, float(cell_m))
 
 
 @njit(cache=True, nogil=True)
