@@ -253,3 +253,21 @@ def test_changed_boxes_refuses_keys_or_orders_that_do_not_fit_the_meshes():
         changed_boxes(room, broken, old_keys=kr, new_keys=kg)
     np.testing.assert_array_equal(changed_boxes(room, grown, old_keys=kr, new_keys=kg, old_order=np.argsort(kr),
                                                 new_order=np.argsort(kg)), changed_boxes(room, grown))
+
+
+def test_a_mesh_changed_in_place_between_updates_is_trimmed_as_from_scratch():
+    """A method may return the same mesh object, edited in place: the trimmer kept that object
+    as "the last mesh", so the triangles that left were looked up at their new positions, the
+    views that saw only where they had been were not rendered again, and the trim differed
+    from the from-scratch one. It keeps a copy now."""
+    box = _box((0.3, 0.6, 1.4), 0.3)
+    mesh = trimesh.util.concatenate([room_mesh(), box])
+    trimmer = MeshTrimmer(scale=0.5)
+    views = dict(enumerate(_cameras(trimmer, trajectory(6))))
+    trimmer.update(mesh, views)
+    vertices = mesh.vertices.copy()
+    vertices[-len(box.vertices):, 0] += 0.6  # the box moves sideways, in the same object
+    mesh.vertices = vertices
+    got = trimmer.update(mesh, views)
+    want = MeshTrimmer(scale=0.5).trim(mesh, list(views.values()))
+    assert np.array_equal(got.faces, want.faces) and np.array_equal(got.vertices, want.vertices)

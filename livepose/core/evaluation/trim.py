@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Iterator, Optional, Sequence
+from typing import Any, Iterator, NamedTuple, Optional, Sequence
 
 import numpy as np
 from numba import njit
@@ -404,6 +404,13 @@ def _same(a: np.ndarray, b: Any) -> bool:
     return a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
+class _MeshCopy(NamedTuple):
+    """The (V, 3) vertices and (F, 3) faces of the last mesh a trimmer saw (what changed_boxes reads)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
 class MeshTrimmer:
     """Render-and-refuse trimming with the evaluation's TSDF parameters.
 
@@ -431,7 +438,7 @@ class MeshTrimmer:
         #: view key -> the blocks its fused depth wrote to (TSDFVolume.integrate's return value)
         self._blocks: dict[int, np.ndarray] = {}
         self._mesh = None
-        self._last_input = None  # the mesh of the last update (to find what changed)
+        self._last_input: Optional[_MeshCopy] = None  # a copy of the mesh of the last update (to find what changed)
         self._last_keys: Optional[np.ndarray] = None  # its triangle_keys
         self._last_order: Optional[np.ndarray] = None  # and their argsort
 
@@ -489,7 +496,9 @@ class MeshTrimmer:
         keys, pixels = self._plan_renders(mesh, views, keys_now, order_now)
         c0 = time.perf_counter()
         render_s, fuse_s, n_refused = self._render_and_refuse(mesh, views, keys, pixels)
-        self._last_input, self._last_keys, self._last_order = mesh, keys_now, order_now
+        # a copy: a method may hand in the same mesh object, changed in place, at the next call
+        self._last_input = _MeshCopy(np.array(mesh.vertices, dtype=np.float64), np.array(mesh.faces, dtype=np.int64))
+        self._last_keys, self._last_order = keys_now, order_now
         f0 = time.perf_counter()
         n_refused += self._drop_views_not_in(views)
         fuse_s += time.perf_counter() - f0
