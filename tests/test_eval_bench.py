@@ -29,3 +29,23 @@ def test_bench_eval_prints_a_table_then_one_json_line(hololens_dir, tmp_path, ca
     assert (tmp_path / "with_eval" / "metrics.json").is_file() and (tmp_path / "recon_only" / "metrics.json").is_file()
     off = json.loads((tmp_path / "recon_only" / "metrics.json").read_text())
     assert off["fscore"] is None and off["eval_s"] == 0.0
+
+
+def test_bench_eval_refuses_repeats_that_score_differently_in_any_metric(tmp_path, monkeypatch):
+    """The bench reports the last run's F-score and chamfer as the config's: repeats that agree
+    on the F-score but not on the chamfer (or another metric) must stop it too, not print one
+    of them (fast: the runs are stubbed, only the bookkeeping of main is under test)."""
+    from livepose.core.bench import eval as bench_eval
+
+    calls = {"n": 0}
+
+    def fake_run(overrides, out_dir):
+        calls["n"] += 1
+        if "eval.enabled=false" in overrides:
+            return {"recon_s": 1.0, "fscore": None}, 2.0, 2.0
+        chamfer = 0.05 if calls["n"] < 5 else 0.06  # the second with-eval run's chamfer differs
+        return {"recon_s": 1.0, "eval_s": 1.0, "fscore": 0.9, "chamfer": chamfer, "n_checkpoints": 3}, 3.0, 3.0
+
+    monkeypatch.setattr(bench_eval, "_one_run", fake_run)
+    with pytest.raises(RuntimeError, match="scored differently"):
+        bench_eval.main(["--out", str(tmp_path), "--repeat", "2"])

@@ -81,6 +81,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default=None, help="keep the two run directories here (default: a temporary folder)")
     parser.add_argument("--repeat", type=int, default=3, help="pairs of runs (eval off, eval on) whose medians are reported (default 3)")
     args, extra = parser.parse_known_args(argv)
+    from livepose.core.evaluation.metrics import METRIC_KEYS
     if args.repeat < 1:
         parser.error(f"--repeat: expected a positive number of pairs, got {args.repeat}")
     overrides = _overrides(extra)
@@ -96,15 +97,16 @@ def main(argv: list[str]) -> int:
         pairs.append({"recon_method_s": float(recon.get("recon_s") or 0.0), "recon_run_wall_s": r_wall, "recon_run_cpu_s": r_cpu,
                       "eval_s": float(full.get("eval_s") or 0.0), "eval_run_wall_s": f_wall, "eval_run_cpu_s": f_cpu,
                       "eval_overhead_cpu_s": f_cpu - r_cpu, "eval_over_recon_run_cpu": (f_cpu - r_cpu) / r_cpu if r_cpu else None,
-                      "fscore": full.get("fscore")})
+                      "fscore": full.get("fscore"), "scores": {k: full.get(k) for k in (*METRIC_KEYS, *(f"final_{m}" for m in METRIC_KEYS))}})
         part_runs.append(_sum_rows(
             base / "with_eval" / "checkpoints.csv",
             ("gt_fuse_ms", "gt_mesh_ms", "trim_cull_ms", "trim_render_ms", "trim_fuse_ms", "trim_mesh_ms", "metrics_ms"),
         ))
 
-    if len({repr(p["fscore"]) for p in pairs}) > 1:  # the same run must score the same: never average that away
+    # the same run must score the same (every metric, not only the F-score): never report one of them
+    if len({repr(sorted(p["scores"].items())) for p in pairs}) > 1:
         raise RuntimeError(f"livepose bench eval: the {args.repeat} runs of one config scored differently: "
-                           f"{[p['fscore'] for p in pairs]}")
+                           f"{[p['scores'] for p in pairs]}")
 
     def median(key: str) -> Any:
         values = [p[key] for p in pairs if p[key] is not None]
