@@ -271,3 +271,26 @@ def test_a_mesh_changed_in_place_between_updates_is_trimmed_as_from_scratch():
     got = trimmer.update(mesh, views)
     want = MeshTrimmer(scale=0.5).trim(mesh, list(views.values()))
     assert np.array_equal(got.faces, want.faces) and np.array_equal(got.vertices, want.vertices)
+
+
+def test_a_move_below_float32_resolution_is_a_change_for_the_incremental_trim():
+    """The renderer works on the float64 corners, but triangles were compared by a hash of their
+    float32 corners: a float64 mesh whose vertices moved by less than float32 resolution kept
+    its triangle keys, so views (or pixels) that saw only such triangles were not rendered
+    again and the incremental trim differed from the from-scratch one."""
+    from livepose.core.evaluation.trim import triangle_keys
+
+    room = _dense(room_mesh(), 0.1)
+    v = np.asarray(room.vertices).astype(np.float32).astype(np.float64)
+    ulp = np.spacing(np.abs(v).astype(np.float32)).astype(np.float64)
+    views = None
+    for frac in (-0.2, 0.3, 0.45):
+        trimmer = MeshTrimmer(scale=0.5)
+        views = views or dict(enumerate(_cameras(trimmer, trajectory(6))))
+        before = trimesh.Trimesh(v, room.faces, process=False)
+        trimmer.update(before, views)
+        after = trimesh.Trimesh(np.where(v != 0, v + frac * ulp, v), room.faces, process=False)
+        assert not np.array_equal(triangle_keys(before), triangle_keys(after))
+        got = trimmer.update(after, views)
+        want = MeshTrimmer(scale=0.5).trim(after, list(views.values()))
+        assert np.array_equal(got.faces, want.faces) and np.array_equal(got.vertices, want.vertices), frac

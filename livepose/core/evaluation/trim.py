@@ -125,15 +125,17 @@ def render_depths(mesh: Any, cameras: Sequence[Camera]) -> list[np.ndarray]:
 
 
 def triangle_keys(mesh: Any) -> np.ndarray:
-    """(F,) uint64 hash of each triangle's three float32 vertex positions (order-free).
+    """(F,) uint64 hash of each triangle's three float64 vertex positions (order-free).
 
     Two meshes share a triangle when it has the same corners, whatever the vertex and
-    face order; used to find the part of a predicted mesh that changed.
+    face order; used to find the part of a predicted mesh that changed. The float64 bits,
+    since the renderer draws the float64 corners (float32 ones missed a corner that moved
+    by less than float32 resolution, whose render still changed).
     """
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0:
         return np.zeros(0, dtype=np.uint64)
-    bits = np.ascontiguousarray(mesh.vertices, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    bits = np.ascontiguousarray(mesh.vertices, dtype=np.float64).reshape(-1, 3).view(np.uint64)
     with np.errstate(over="ignore"):
         vh = splitmix64(splitmix64(splitmix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
         a, b, c = vh[faces[:, 0]], vh[faces[:, 1]], vh[faces[:, 2]]
