@@ -164,3 +164,20 @@ def test_offered_keyframe_depths_are_not_read_again_and_change_nothing(monkeypat
     assert frame.depth.any() and other.offer(4, frame.depth, frame.intrinsics)
     frame.depth[:] = 0  # a method changing its frame's array cannot change the ground truth
     assert other.depth_and_intrinsics(4)[0].any()
+
+
+def test_odd_pose_inputs_and_a_restored_state_independent_of_the_callers_arrays():
+    """No pose yet is an empty target, a pose array of the wrong shape an error naming the
+    shape; a loaded state keeps its own poses (the caller's array may be reused after)."""
+    ds = SceneDataset(6)
+    live = LiveGroundTruth(ds, stride=1)
+    assert live.target_poses(3, []) == {}
+    with pytest.raises(ValueError, match=r"expected \(n, 4, 4\).*\(4, 4\)"):
+        live.target_poses(3, np.eye(4))
+    live.update(5, current_poses(ds.gt_poses, 5))
+    state = live.state_dict()
+    back = LiveGroundTruth(ds, stride=1)
+    back.load_state_dict(state)
+    state["poses"][:] = np.nan  # the caller recycles its array
+    _assert_same_mesh(back.mesh(), live.mesh())
+    assert all(np.isfinite(p).all() for p in back.integrated.values())

@@ -128,9 +128,14 @@ class LiveGroundTruth:
 
     def target_poses(self, t: int, poses: np.ndarray) -> dict[int, np.ndarray]:
         """frame -> current pose for the selected frames up to t whose pose is valid."""
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.size == 0:
+            return {}
+        if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+            raise ValueError(f"live ground truth at t={t}: expected (n, 4, 4) camera-to-world poses, got shape {arr.shape}")
         sel = selected_frames(t, self.stride, len(self.dataset))
-        sel = sel[sel < len(poses)]
-        chosen = np.asarray(poses, dtype=np.float64)[sel]  # (n, 4, 4)
+        sel = sel[sel < len(arr)]
+        chosen = arr[sel]  # (n, 4, 4), a copy
         valid = np.isfinite(chosen).all(axis=(1, 2))
         return {int(i): p for i, p in zip(sel[valid].tolist(), chosen[valid])}
 
@@ -157,14 +162,16 @@ class LiveGroundTruth:
             elif cur.tobytes() != old.tobytes():  # bit for bit (both finite float64 (4, 4))
                 moved.append(i)
         new = [i for i in target if i not in self.integrated]
-        for i in sorted(lost):
+        for i in sorted(lost):  # forgotten only once removed, so a refusal leaves the bookkeeping true
             depth, K = self.depth_and_intrinsics(i)
-            self.volume.deintegrate(depth, K, self.integrated.pop(i), blocks=self._blocks.pop(i, None))
+            self.volume.deintegrate(depth, K, self.integrated[i], blocks=self._blocks.get(i))
+            del self.integrated[i]
+            self._blocks.pop(i, None)
         for i in sorted(moved):  # de-integration at the old pose and integration at the new, in one pass
             depth, K = self.depth_and_intrinsics(i)
             pose = target[i].copy()
             self._blocks[i] = self.volume.move_frame(depth, K, self.integrated[i], depth, K, pose,
-                                                     old_blocks=self._blocks.pop(i, None))
+                                                     old_blocks=self._blocks.get(i))
             self.integrated[i] = pose
         for i in sorted(new):
             depth, K = self.depth_and_intrinsics(i)
@@ -218,7 +225,7 @@ class LiveGroundTruth:
             raise ValueError(f"live ground truth state: expected ({len(frames)}, 4, 4) poses for {len(frames)} frames, got {poses.shape}")
         self.volume = self._new_volume()
         self.integrated, self._blocks = {}, {}
-        self._restore = {int(i): p for i, p in zip(frames, poses)}
+        self._restore = {int(i): p.copy() for i, p in zip(frames, poses)}  # not views into the caller's array
         self.t = None if int(state["t"]) < 0 else int(state["t"])
         self._mesh = None
 
