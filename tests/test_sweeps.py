@@ -146,6 +146,34 @@ def test_a_sweep_with_a_failed_job_exits_1_naming_it_and_an_old_failure_is_not_c
     assert SweepFailures.failed == []
 
 
+def test_a_job_crashing_with_a_bug_still_lets_the_sweep_name_every_failed_job(tmp_path, capfd, monkeypatch):
+    """A bug (not a livepose error) in one job: Hydra's basic launcher runs the others, then
+    raises before the sweep's end hook; the failed folders, the crashed one and one refused
+    with a config error, are still named, and the crash itself is shown, not swallowed."""
+    import livepose.core.runner as runner
+    from livepose.core.commands.run import SweepFailures
+
+    real = runner.run_online
+
+    def crash_at_two_metres(cfg, out_dir):
+        if float(cfg.eval.max_depth) == 2.0:
+            raise RuntimeError("a plugin's bug")
+        return real(cfg, out_dir)
+
+    monkeypatch.setattr(runner, "run_online", crash_at_two_metres)
+    sweep = tmp_path / "sw"
+    argv = ["run", "-m", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${eval.max_depth}", "strategy=deintegrate",
+            *TINY, "eval.max_depth=2.0,-1.0,3.0"]
+    with pytest.raises(RuntimeError, match="a plugin's bug"):
+        cli.main(argv)
+    err = capfd.readouterr().err
+    assert "2 job(s) of this sweep failed" in err
+    assert str(sweep / "2.0") in err and str(sweep / "-1.0") in err
+    assert sorted(_runs(sweep)) == ["3.0"]  # the job after the crash ran
+    assert "a plugin's bug" in (sweep / "2.0" / "livepose-error.log").read_text()
+    assert SweepFailures._open is None
+
+
 def test_split_files_give_one_sweep_value_and_bad_ones_name_the_line(tmp_path, capsys):
     from livepose.core.commands.split import read_split, split_path
     from livepose.core.errors import ConfigError, DataFormatError

@@ -137,6 +137,9 @@ class SweepFailures:
 
     #: job folders that failed in the sweeps of this process (read by :func:`main`)
     failed: list = []
+    #: (callback, config) of a sweep whose end hook has not run yet: a job that crashed with a
+    #: bug (not a livepose error) makes Hydra's basic sweeper raise after the batch, before it
+    _open: Optional[tuple] = None
 
     def __init__(self, **_: Any) -> None:
         self._before: Optional[dict] = None
@@ -189,6 +192,7 @@ class SweepFailures:
         self._before = self._logs(config)  # failures of earlier submissions are not this sweep's
         self._sweep_log_before = self._sweep_log_size(config)
         SweepFailures.failed = []
+        SweepFailures._open = (self, config)
 
     def on_multirun_end(self, config: Any, **_: Any) -> None:
         from pathlib import Path
@@ -205,6 +209,17 @@ class SweepFailures:
             data = b""
         failed.update(line.split("\t", 1)[0] for line in data.decode(errors="replace").splitlines() if "\t" in line)
         SweepFailures.failed = sorted(failed)
+        SweepFailures._open = None
+
+    @classmethod
+    def close_after_crash(cls) -> list:
+        """The failed job folders of a sweep that raised before its end hook ran (else [])."""
+        opened, cls._open = cls._open, None
+        if opened is None:
+            return []
+        callback, config = opened
+        callback.on_multirun_end(config)
+        return cls.failed
 
     # the job-side hooks hydra calls too (nothing to do there)
     def on_run_start(self, config: Any, **_: Any) -> None: ...
@@ -243,18 +258,30 @@ def main(argv: list[str]) -> int:
         print(methods_help() + "\n", flush=True)
     check_group_names(argv)
     errors: list = []
-    SweepFailures.failed = []
-    hydra_app("run", lambda cfg: run_task(cfg, errors), argv, "livepose run")
-    failed = SweepFailures.failed
-    if failed:  # a sweep: every failed job, whichever process ran it
-        import sys
-
-        shown = failed[:20]
-        more = f"\n  ... and {len(failed) - len(shown)} more" if len(failed) > len(shown) else ""
-        print(f"livepose run: {len(failed)} job(s) of this sweep failed (the others went on); each folder's "
-              f"{FAILURE_FILE} says why (or the sweep folder's {SWEEP_FAILURE_FILE}, for a folder that could not "
-              "be written):\n  " + "\n  ".join(shown) + more, file=sys.stderr, flush=True)
+    SweepFailures.failed, SweepFailures._open = [], None
+    try:
+        hydra_app("run", lambda cfg: run_task(cfg, errors), argv, "livepose run")
+    except Exception:
+        # a job crashed with a bug: every job of the batch ran, but Hydra raises before the
+        # sweep's end hook; the failed folders are named all the same, then the crash is shown
+        _print_failed(SweepFailures.close_after_crash())
+        raise
+    if _print_failed(SweepFailures.failed):  # a sweep: every failed job, whichever process ran it
         return 1
     if errors:
         raise errors[0]
     return 0
+
+
+def _print_failed(failed: list) -> bool:
+    """Name a sweep's failed job folders on stderr; whether there were any."""
+    if not failed:
+        return False
+    import sys
+
+    shown = failed[:20]
+    more = f"\n  ... and {len(failed) - len(shown)} more" if len(failed) > len(shown) else ""
+    print(f"livepose run: {len(failed)} job(s) of this sweep failed (the others went on); each folder's "
+          f"{FAILURE_FILE} says why (or the sweep folder's {SWEEP_FAILURE_FILE}, for a folder that could not "
+          "be written):\n  " + "\n  ".join(shown) + more, file=sys.stderr, flush=True)
+    return True
