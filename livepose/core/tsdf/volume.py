@@ -466,6 +466,36 @@ class TSDFVolume:
         if dead.size:
             self._release([key_list[present[i]] for i in dead.tolist()], slots[dead])
 
+    def _swap_plan(self, keys_old: np.ndarray, keys_new: np.ndarray):
+        """Blocks of a swap of one frame for another: (keys, roles (1 old, 2 new, 3 both), slots,
+        key list, positions newly allocated); blocks absent now hold no term of the old frame."""
+        keys, roles = K_.merge_roles(keys_old, keys_new)
+        index = self._index
+        slots = np.fromiter((index.get(key, -1) for key in keys.tolist()), dtype=np.int64, count=keys.shape[0])
+        roles[slots < 0] &= 2  # an absent block holds no term of the old frame (its integration kept no voxel there)
+        keep = roles > 0
+        keys, roles, slots = keys[keep], roles[keep], slots[keep]
+        key_list = keys.tolist()
+        return keys, roles, slots, key_list, self._allocate(keys, slots)
+
+    def _refuse_swap(self, what: str, old: str, stats: np.ndarray, undo, key_list: list, slots: np.ndarray,
+                     new: np.ndarray) -> None:
+        """After a swap pass: undo it and raise when a weight went negative or past the maximum."""
+        bad_negative, bad_overflow = int(stats[:, 1].sum()), int(stats[:, 3].sum())
+        if not (bad_negative or bad_overflow):
+            return
+        undo()  # integer sums: this restores the state exactly
+        self._release_empty(key_list, slots, new)
+        if bad_negative:
+            raise ValueError(
+                f"{what}: the {old} (with these intrinsics, pose and weight) was not integrated into this volume; "
+                f"{bad_negative} voxel weights would become negative. Pass the fused one and its pose."
+            )
+        raise ValueError(
+            f"{what}: {bad_overflow} voxels would pass the maximum accumulated weight "
+            f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
+        )
+
     def replace_depth(
         self,
         old_depth: Any,
@@ -502,35 +532,16 @@ class TSDFVolume:
         if n_changed == 0:
             return keys_old  # the terms cancel everywhere
         keys_new = self._touched_keys(d_new, k, p)
-        keys, roles = K_.merge_roles(keys_old, keys_new)
-        key_list = keys.tolist()
-        index = self._index
-        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        # an absent block holds no term of the old map (its integration kept no voxel there)
-        roles[slots < 0] &= 2
-        keep = roles > 0
-        keys, roles, slots = keys[keep], roles[keep], slots[keep]
-        key_list = keys.tolist()
-        new = self._allocate(keys, slots)
+        keys, roles, slots, key_list, new = self._swap_plan(keys_old, keys_new)
         if use_color:
             colors = (c_old, c_new, self._color_sum)
         else:
             colors = (np.zeros((1, 1, 3), dtype=np.uint8),) * 2 + (np.zeros((1, 1, 3), dtype=np.int32),)
         stats = self._run_replace(slots, roles, d_old, d_new, colors, sat, k, p, wq, use_color)
         visited = stats[:, 4] == 1
-        bad_negative, bad_overflow = int(stats[:, 1].sum()), int(stats[:, 3].sum())
-        if bad_negative or bad_overflow:
-            self._run_replace(slots, roles, d_old, d_new, colors, sat, k, p, -wq, use_color)  # integer sums: restores
-            self._release_empty(key_list, slots, new)
-            if bad_negative:
-                raise ValueError(
-                    "replace_depth: the old depth map (with these intrinsics, pose and weight) was not integrated into "
-                    f"this volume; {bad_negative} voxel weights would become negative. Pass the fused map and its pose."
-                )
-            raise ValueError(
-                f"replace_depth: {bad_overflow} voxels would pass the maximum accumulated weight "
-                f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
-            )
+        self._refuse_swap("replace_depth", "old depth map", stats,
+                          lambda: self._run_replace(slots, roles, d_old, d_new, colors, sat, k, p, -wq, use_color),
+                          key_list, slots, new)
         self._mark_dirty(keys[visited])
         dead = np.flatnonzero(visited & (stats[:, 2] == 0))
         if dead.size:  # blocks left without an observed voxel (new blocks no voxel landed in, too)
@@ -564,18 +575,10 @@ class TSDFVolume:
         d_new, k_new, p_new, _, c_new = self._prepare(new_depth, new_intrinsics, new_pose, weight, new_color)
         keys_old = self._touched_keys(d_old, k_old, p_old) if old_blocks is None else _block_list(old_blocks)
         keys_new = self._touched_keys(d_new, k_new, p_new)
-        keys, roles = K_.merge_roles(keys_old, keys_new)
+        keys, roles, slots, key_list, new = self._swap_plan(keys_old, keys_new)
         if keys.size == 0:
             return keys_new
-        key_list = keys.tolist()
-        index = self._index
-        slots = np.fromiter((index.get(key, -1) for key in key_list), dtype=np.int64, count=len(key_list))
-        roles[slots < 0] &= 2  # an absent block holds no term of the old frame
-        keep = roles > 0
-        keys, roles, slots = keys[keep], roles[keep], slots[keep]
-        key_list = keys.tolist()
         self._mark_dirty(keys)
-        new = self._allocate(keys, slots)
         use_color = self._color_sum is not None
         color_sum = self._color_sum if use_color else np.zeros((1, 1, 3), dtype=np.int32)
         proj_old, proj_new = _projection(k_old, p_old), _projection(k_new, p_new)
@@ -590,19 +593,7 @@ class TSDFVolume:
             _run_chunked(job, slots.shape[0])
 
         run(wq)
-        bad_negative, bad_overflow = int(stats[:, 1].sum()), int(stats[:, 3].sum())
-        if bad_negative or bad_overflow:
-            run(-wq)  # integer sums: this restores the state exactly
-            self._release_empty(key_list, slots, new)
-            if bad_negative:
-                raise ValueError(
-                    "move_frame: the old frame (depth, intrinsics, pose, weight) was not integrated into this volume; "
-                    f"{bad_negative} voxel weights would become negative. Pass the pose it was integrated with."
-                )
-            raise ValueError(
-                f"move_frame: {bad_overflow} voxels would pass the maximum accumulated weight "
-                f"{K_.MAX_WEIGHT_Q / K_.WEIGHT_SCALE:g}; integrate fewer frames or with smaller weights"
-            )
+        self._refuse_swap("move_frame", "old frame", stats, lambda: run(-wq), key_list, slots, new)
         dead = np.flatnonzero(stats[:, 2] == 0)
         if dead.size:  # blocks left without an observed voxel (new blocks no voxel landed in, too)
             self._release([key_list[i] for i in dead.tolist()], slots[dead])
